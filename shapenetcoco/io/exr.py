@@ -1,0 +1,50 @@
+"""EXR reading and writing with the OpenEXR Python bindings.
+
+``read_channels`` flattens single- and multi-part files into one dict of
+``"layer.channel" -> (H, W) float32 array``; Cycles' multilayer files are
+multi-part with names ``ViewLayer.<pass>.<channel>``, whose ``ViewLayer.``
+prefix is dropped.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+COMPRESSION = {
+    "zip": OpenEXR.ZIP_COMPRESSION,
+    "zips": OpenEXR.ZIPS_COMPRESSION,
+    "piz": OpenEXR.PIZ_COMPRESSION,
+    "none": OpenEXR.NO_COMPRESSION,
+}
+
+
+class ExrError(ValueError):
+    """An EXR file that cannot be read or lacks a channel."""
+
+
+def read_channels(path: str | os.PathLike, strip_prefix: str = "ViewLayer.") -> dict[str, np.ndarray]:
+    """All channels of an EXR as ``name -> (H, W) float32``; interleaved RGB(A) parts are split."""
+    out: dict[str, np.ndarray] = {}
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            for part in f.parts:
+                for name, channel in part.channels.items():
+                    key = name[len(strip_prefix):] if strip_prefix and name.startswith(strip_prefix) else name
+                    out[key] = np.asarray(channel.pixels, dtype=np.float32)
+    except Exception as exc:
+        raise ExrError(f"cannot read EXR {path}: {exc}") from exc
+    return out
+
+
+def write_channels(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool = False,
+                   compression: str = "zip") -> None:
+    """Write ``name -> (H, W)`` arrays as one scanline part, float32 or half, lossless."""
+    dtype = np.float16 if half else np.float32
+    data = {name: np.ascontiguousarray(array, dtype=dtype) for name, array in channels.items()}
+    header = {"compression": COMPRESSION[compression], "type": OpenEXR.scanlineimage}
+    with OpenEXR.File(header, data) as f:
+        f.write(str(Path(path)))
