@@ -1,0 +1,280 @@
+"""Command line: ``shapenetcoco generate OUT ...``.
+
+Bad arguments end with one line on stderr naming the argument and exit code 2,
+before any work starts; a run where an instance failed exits 1.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__, catalog, splits
+from .sources import meshfolder, shapenet
+from .sources.items import MeshItem
+
+EXIT_USAGE = 2
+
+
+class ArgError(Exception):
+    def __init__(self, arg: str, message: str):
+        super().__init__(f"{arg}: {message}")
+
+
+def fail_usage(command: str, exc: Exception) -> None:
+    click.echo(f"shapenetcoco {command}: error: {exc}", err=True)
+    sys.exit(EXIT_USAGE)
+
+
+def parse_range(arg: str, text: str | None) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ArgError(arg, f"expected 'LO,HI' or one number, got {text!r}") from None
+    if len(values) == 1:
+        values = values * 2
+    if len(values) != 2 or values[0] > values[1]:
+        raise ArgError(arg, f"expected 'LO,HI' with LO <= HI, got {text!r}")
+    return values
+
+
+@click.group()
+@click.version_option(__version__, prog_name="shapenetcoco")
+def main() -> None:
+    """Regenerate the ShapeNetCOCO / ShapeNetPlain datasets (NOCS and X-NOCS maps)."""
+
+
+@main.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--shapenet", "shapenet_dir", type=click.Path(path_type=Path),
+              help="ShapeNetCore v1 or v2 folder (layout detected).")
+@click.option("--meshes", "mesh_dir", type=click.Path(path_type=Path),
+              help="Any folder tree of OBJ/PLY/GLB/OFF/STL meshes, rendered as --category.")
+@click.option("--category", help="Category of --meshes (name or synset).")
+@click.option("--categories", default="cars,chairs,airplanes", show_default=True,
+              help="Comma-separated categories (names or synsets) for --shapenet and the embedded default.")
+@click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
+@click.option("--variant", default="coco", show_default=True, help="Preset: coco or plain.")
+@click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
+@click.option("--width", type=int, help="Image width in pixels (intrinsics scale with it unless given).")
+@click.option("--height", type=int, help="Image height in pixels.")
+@click.option("--focal", type=float, help="Focal length in pixels (fx = fy).")
+@click.option("--cx", type=float, help="Principal point x in pixels (OpenCV, pixel centres at integers).")
+@click.option("--cy", type=float, help="Principal point y in pixels.")
+@click.option("--samples", type=int, help="Cycles samples of the RGB render.")
+@click.option("--denoise", type=click.Choice(["fast", "accurate", "none"]), help="OpenImageDenoise prefilter.")
+@click.option("--distance", help="Camera distance LO,HI in bounding-box diagonals.")
+@click.option("--elevation", help="Camera elevation LO,HI in degrees.")
+@click.option("--azimuth", help="Camera azimuth LO,HI in degrees.")
+@click.option("--layers", type=int, help="Also write the first K depth-peeling layers (nocs_kK, depth_kK).")
+@click.option("--backgrounds", help="Photo folder (e.g. COCO train2017), or panoramas | skimage | white.")
+@click.option("--coco-annotations", type=click.Path(path_type=Path),
+              help="COCO instances_*.json: skip photos showing the rendered category.")
+@click.option("--split", "split_text", default="0.8,0.1,0.1", show_default=True,
+              help="train,val,test fractions, assigned by hashing the model id.")
+@click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Blender processes in parallel.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
+@click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
+@click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
+             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
+             coco_annotations, split_text, split_file, workers, seed, timeout, half, no_progress):
+    """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
+    from .generate import DatasetMismatch, Generator
+
+    try:
+        config, items, split_of, background = resolve(
+            out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
+            focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
+            coco_annotations, split_text, split_file, workers, seed, timeout, half)
+        gen = Generator(out, config, items, split_of, background, progress=not no_progress)
+        gen.prepare_out()
+    except (ArgError, ValueError, DatasetMismatch, OSError) as exc:
+        fail_usage("generate", exc)
+    summary = gen.run(workers=workers)
+    click.echo(summary.line(), err=True)
+    if summary.views:
+        phases = ", ".join(f"{k} {v / summary.views:.3f}" for k, v in sorted(summary.phases.items())
+                           if k in ("rgb", "peel", "peel_last", "write", "prepare", "setup"))
+        click.echo(f"seconds per view: {phases}", err=True)
+    for record in summary.failures[:10]:
+        click.echo(f"failed: {record['synset']}/{record['model_id']}: {record['reason']}", err=True)
+    if summary.failed:
+        click.echo(f"{summary.failed} instance(s) failed: see {out / 'failures.jsonl'}; "
+                   "fix or remove them and run the same command again to retry", err=True)
+    sys.exit(1 if summary.failed else 0)
+
+
+def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
+            focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
+            coco_annotations, split_text, split_file, workers, seed, timeout, half):
+    """Check every argument and build (config, items, split_of, background source)."""
+    from .sources import backgrounds as bgmod
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ArgError("OUT", f"{out} exists and is not a folder")
+    parent = out.resolve().parent
+    if not out.exists() and not parent.is_dir():
+        raise ArgError("OUT", f"parent folder {parent} does not exist")
+    if not os.access(out if out.exists() else parent, os.W_OK):
+        raise ArgError("OUT", f"{out if out.exists() else parent} is not writable")
+    try:
+        preset = catalog.load_preset(variant)
+    except ValueError as exc:
+        raise ArgError("--variant", str(exc)) from None
+    config = dict(preset)
+    base_w, base_h = preset["width"], preset["height"]
+    if width is not None or height is not None:
+        width = width if width is not None else round(base_w * (height / base_h))
+        height = height if height is not None else round(base_h * (width / base_w))
+        if not (8 <= width <= 16384):
+            raise ArgError("--width", f"must be between 8 and 16384 pixels, got {width}")
+        if not (8 <= height <= 16384):
+            raise ArgError("--height", f"must be between 8 and 16384 pixels, got {height}")
+        scale = width / base_w
+        config.update(width=width, height=height, fx=preset["fx"] * scale, fy=preset["fy"] * scale,
+                      cx=(preset["cx"] + 0.5) * scale - 0.5, cy=(preset["cy"] + 0.5) * (height / base_h) - 0.5)
+    if focal is not None:
+        if not focal > 0:
+            raise ArgError("--focal", f"must be > 0, got {focal}")
+        config.update(fx=focal, fy=focal)
+    if cx is not None:
+        config["cx"] = cx
+    if cy is not None:
+        config["cy"] = cy
+    if not (-0.5 <= config["cx"] <= config["width"] - 0.5):
+        raise ArgError("--cx", f"principal point {config['cx']} is outside the image")
+    if not (-0.5 <= config["cy"] <= config["height"] - 0.5):
+        raise ArgError("--cy", f"principal point {config['cy']} is outside the image")
+    if views is not None:
+        if not (1 <= views <= 10000):
+            raise ArgError("--views", f"must be between 1 and 10000, got {views}")
+        config["views"] = views
+    if samples is not None:
+        if not (1 <= samples <= 65536):
+            raise ArgError("--samples", f"must be between 1 and 65536, got {samples}")
+        config["samples"] = samples
+    if denoise is not None:
+        config["denoise"] = denoise
+    if layers is not None:
+        if not (1 <= layers <= 64):
+            raise ArgError("--layers", f"must be between 1 and 64, got {layers}")
+        config["layers"] = layers
+    for arg, text, key in (("--distance", distance, "distance"), ("--elevation", elevation, "elevation"),
+                           ("--azimuth", azimuth, "azimuth")):
+        value = parse_range(arg, text)
+        if value is not None:
+            config[key] = value
+    if config["distance"][0] <= 0.5:
+        raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object)")
+    if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
+        raise ArgError("--elevation", "must lie within [-90, 90] degrees")
+    if workers < 1 or workers > 256:
+        raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
+    if not timeout > 0:
+        raise ArgError("--timeout", f"must be > 0 seconds, got {timeout}")
+    if limit is not None and limit < 1:
+        raise ArgError("--limit", f"must be >= 1, got {limit}")
+
+    # sources
+    if shapenet_dir is not None and mesh_dir is not None:
+        raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
+    items: list[MeshItem] = []
+    source_desc: dict
+    if mesh_dir is not None:
+        if not Path(mesh_dir).is_dir():
+            raise ArgError("--meshes", f"{mesh_dir} is not a folder")
+        if not category:
+            raise ArgError("--category", "required with --meshes (e.g. --category chairs)")
+        try:
+            cat = catalog.resolve_category(category)
+        except ValueError as exc:
+            raise ArgError("--category", str(exc)) from None
+        items = meshfolder.list_models(Path(mesh_dir), cat, limit)
+        if not items:
+            raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
+        cats = [cat]
+        source_desc = {"kind": "meshes", "root": str(Path(mesh_dir).resolve()), "category": cat.name}
+    else:
+        try:
+            cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
+        except ValueError as exc:
+            raise ArgError("--categories", str(exc)) from None
+        if not cats:
+            raise ArgError("--categories", "no category given")
+        if shapenet_dir is not None:
+            if not Path(shapenet_dir).is_dir():
+                raise ArgError("--shapenet", f"{shapenet_dir} is not a folder")
+            try:
+                version = shapenet.detect_version(Path(shapenet_dir), [c.synset for c in cats])
+            except ValueError as exc:
+                raise ArgError("--shapenet", str(exc)) from None
+            for cat in cats:
+                items += shapenet.list_models(Path(shapenet_dir), cat, limit)
+            source_desc = {"kind": "shapenet", "root": str(Path(shapenet_dir).resolve()), "version": version}
+        else:
+            known = catalog.procedural_names()
+            for cat in cats:
+                if cat.name not in known:
+                    raise ArgError("--categories", f"the embedded default has only {', '.join(known)}; "
+                                   f"use --shapenet or --meshes for {cat.name}")
+            from .sources import procedural
+            n = limit if limit is not None else 4
+            for cat in cats:
+                for index in range(n):
+                    items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
+                                          procedural=(cat.name, index, seed)))
+            source_desc = {"kind": "procedural"}
+
+    # backgrounds
+    kind = backgrounds if backgrounds is not None else config["background"]
+    exclude = tuple(sorted({n for c in cats for n in c.coco_names})) if coco_annotations else ()
+    if coco_annotations is not None and not Path(coco_annotations).is_file():
+        raise ArgError("--coco-annotations", f"{coco_annotations} is not a file")
+    if kind not in ("panoramas", "skimage", "white") and not Path(kind).is_dir():
+        raise ArgError("--backgrounds", f"{kind} is not a folder (or panoramas, skimage, white)")
+    try:
+        background = bgmod.open_source(kind, coco_annotations=coco_annotations, exclude_names=exclude)
+    except bgmod.BackgroundError as exc:
+        raise ArgError("--backgrounds", str(exc)) from None
+    if kind == "white":
+        background = None
+
+    # splits
+    keys = [i.key for i in items]
+    if split_file is not None:
+        if not Path(split_file).is_file():
+            raise ArgError("--split-file", f"{split_file} is not a file")
+        try:
+            split_of = splits.assign_from_file(keys, splits.read_split_file(Path(split_file)))
+        except splits.SplitError as exc:
+            raise ArgError("--split-file", str(exc)) from None
+        items = [i for i in items if i.key in split_of]
+        if not items:
+            raise ArgError("--split-file", "names none of the instances found")
+        split_desc = {"file": str(Path(split_file).resolve())}
+    else:
+        try:
+            fractions = splits.parse_fractions(split_text)
+        except splits.SplitError as exc:
+            raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
+        split_of = splits.assign_by_hash(keys, fractions)
+        split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}
+
+    config.update(seed=seed, timeout=timeout, workers=workers, half=bool(half),
+                  categories=[c.name for c in cats], limit=limit, source=source_desc,
+                  background=background.describe() if background is not None else {"kind": "white"},
+                  split=split_desc, threads=max(1, (os.cpu_count() or 1) // workers))
+    return config, items, split_of, background
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,303 @@
+"""The generate pipeline: plan each instance, render it in a Blender worker, write
+its files into a temporary folder, move it into place, then list it in the manifest.
+
+Layout and guarantees (README "Data format", "Failure behaviour"):
+
+- an instance is built in ``OUT/.partial/<synset>_<model_id>/`` and renamed
+  into ``OUT/<split>/<synset>/<model_id>/`` only when every file is written;
+  its manifest line is appended after the rename, so a listed instance is
+  always complete; a folder without a manifest line is redone on resume;
+- a failing instance (bad mesh, worker crash, timeout) is recorded in
+  ``failures.jsonl`` and the run goes on;
+- re-running the same command resumes: listed instances are skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+from tqdm import tqdm
+
+from . import __version__, composite, meshprep, plan
+from .io import manifest as mf
+from .render import RenderError, WorkerProcess
+from .sources.items import MeshItem
+from .splits import SPLITS
+
+# settings that change how a run goes, not what it makes: ignored when resuming
+RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", "limit", "categories")
+
+
+class DatasetMismatch(ValueError):
+    """OUT holds a dataset made with another configuration."""
+
+
+@dataclass
+class Summary:
+    made: int = 0
+    skipped: int = 0
+    failed: int = 0
+    views: int = 0
+    seconds: float = 0.0
+    failures: list = field(default_factory=list)
+    phases: dict = field(default_factory=dict)
+
+    def line(self) -> str:
+        rate = self.views / self.seconds if self.seconds > 0 else 0.0
+        return (f"made {self.made}, skipped {self.skipped} (already done), failed {self.failed}; "
+                f"{self.views} views in {self.seconds:.1f} s ({rate:.2f} views/s)")
+
+
+def versions() -> dict:
+    out = {"shapenetcoco": __version__, "python": platform.python_version(), "platform": platform.platform()}
+    for package in ("bpy", "numpy", "trimesh", "OpenEXR", "pillow"):
+        try:
+            out[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            out[package] = None
+    return out
+
+
+def dataset_record(config: dict, counts: dict | None = None) -> dict:
+    return {
+        "format": "shapenetcoco-v1",
+        "generator": {"name": "shapenetcoco", "version": __version__},
+        "variant": config["variant"],
+        "seed": config["seed"],
+        "intrinsics": plan.intrinsics(config).to_dict(),
+        "config": {k: v for k, v in config.items() if k not in RUNTIME_KEYS},
+        "versions": versions(),
+        "counts": counts or {},
+    }
+
+
+def check_or_write_dataset(out: Path, config: dict) -> None:
+    path = out / "dataset.json"
+    record = dataset_record(config)
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DatasetMismatch(f"{path} is unreadable ({exc}); use a new OUT folder") from exc
+        if old.get("config") != record["config"]:
+            changed = sorted(k for k in set(old.get("config", {})) | set(record["config"])
+                             if old.get("config", {}).get(k) != record["config"].get(k))
+            raise DatasetMismatch(f"{out} holds a dataset made with other settings ({', '.join(changed)}); "
+                                  "resume with the same options or choose a new OUT folder")
+        return
+    mf.write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+
+
+def instance_dir(out: Path, split: str, item: MeshItem) -> Path:
+    path = out / split / item.synset / item.model_id
+    if not path.resolve().is_relative_to(out.resolve()):
+        raise ValueError(f"model id {item.model_id!r} would leave the output folder")
+    return path
+
+
+class Generator:
+    def __init__(self, out: Path, config: dict, items: list[MeshItem], split_of: dict[str, str],
+                 background=None, progress: bool = True):
+        self.out = Path(out)
+        self.config = config
+        self.items = items
+        self.split_of = split_of
+        self.background = background
+        self.progress = progress
+        self.lock = threading.Lock()
+        self.local = threading.local()
+        self.workers: list[WorkerProcess] = []
+        self.summary = Summary()
+
+    # ------------------------------------------------------------------ setup
+
+    def prepare_out(self) -> set[str]:
+        """Create OUT, check dataset.json, repair the manifest, clear leftovers; return done keys."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        check_or_write_dataset(self.out, self.config)
+        manifest = self.out / "manifest.jsonl"
+        mf.repair(manifest)
+        mf.repair(self.out / "failures.jsonl")
+        done = set()
+        for record in mf.read_lines(manifest):
+            folder = self.out / record["split"] / record["synset"] / record["model_id"]
+            if folder.is_dir():
+                done.add(f"{record['synset']}/{record['model_id']}")
+        shutil.rmtree(self.out / ".partial", ignore_errors=True)
+        for item in self.items:  # moved into place but killed before its manifest line
+            if item.key in done:
+                continue
+            for split in SPLITS:
+                stale = self.out / split / item.synset / item.model_id
+                if stale.exists():
+                    shutil.rmtree(stale)
+            stale_source = self.out / "sources" / item.synset / item.model_id
+            if stale_source.exists() and item.procedural is not None:
+                shutil.rmtree(stale_source)
+        return done
+
+    # ------------------------------------------------------------------ one instance
+
+    def worker(self) -> WorkerProcess:
+        proc = getattr(self.local, "proc", None)
+        if proc is None:
+            index = len(self.workers)
+            proc = WorkerProcess(self.out / ".logs" / f"worker{index}.log",
+                                 memory_limit_mb=self.config.get("memory_limit_mb"))
+            self.local.proc = proc
+            with self.lock:
+                self.workers.append(proc)
+        return proc
+
+    def make(self, item: MeshItem) -> dict:
+        """Render and write one instance; returns phase timings. Raises on failure."""
+        partial = self.out / ".partial" / f"{item.synset}_{item.model_id}"
+        shutil.rmtree(partial, ignore_errors=True)
+        raw, inst, source = partial / "raw", partial / "instance", partial / "source"
+        for d in (raw, inst):
+            d.mkdir(parents=True)
+        t0 = time.perf_counter()
+        mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
+        job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), self.background)
+        job_path = partial / "job.json"
+        job_path.write_text(json.dumps(job, indent=1))
+        t1 = time.perf_counter()
+        timings = self.worker().run(job_path, float(self.config["timeout"]))
+        t2 = time.perf_counter()
+        files: list[Path] = []
+        for view, view_meta, bg in zip(job["views"], meta, backgrounds):
+            files += composite.write_view(raw, inst, job, view, view_meta, bg,
+                                          half=bool(self.config.get("half")),
+                                          all_layers=int(self.config["layers"]) > 1)
+        shutil.rmtree(raw)
+        t3 = time.perf_counter()
+        self.finalize(item, partial, inst, source, job, meta, mesh)
+        timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,
+                        "finalize": time.perf_counter() - t3})
+        return timings
+
+    def finalize(self, item, partial, inst, source, job, meta, mesh) -> None:
+        split = self.split_of[item.key]
+        final = instance_dir(self.out, split, item)
+        records = {}
+        inst_files = sorted(inst.iterdir())
+        records.update({f"{split}/{item.key}/{p.name}": {"sha256": mf.sha256_file(p), "bytes": p.stat().st_size}
+                        for p in inst_files})
+        if source.exists():
+            records.update({f"sources/{item.key}/{p.name}": {"sha256": mf.sha256_file(p),
+                                                             "bytes": p.stat().st_size}
+                            for p in sorted(source.iterdir())})
+        stored_job = dict(job, raw_dir=None)
+        stored_job["mesh"] = dict(job["mesh"], path=self.portable(Path(job["mesh"]["path"]), partial, item))
+        job_rel = f"jobs/{item.key}.json"
+        (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
+        records[job_rel] = {"sha256": mf.sha256_file(partial / "job.stored.json"),
+                            "bytes": (partial / "job.stored.json").stat().st_size}
+        record = {"split": split, "category": item.category, "synset": item.synset,
+                  "model_id": item.model_id, "views": len(job["views"]),
+                  "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
+                  "nocs": job["nocs"], "faces": mesh.faces, "files": records}
+        with self.lock:
+            if source.exists():
+                dest = self.out / "sources" / item.synset / item.model_id
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                shutil.rmtree(dest, ignore_errors=True)
+                os.replace(source, dest)
+            job_dest = self.out / job_rel
+            job_dest.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(partial / "job.stored.json", job_dest)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(inst, final)
+            mf.append_line(self.out / "manifest.jsonl", record)
+        shutil.rmtree(partial, ignore_errors=True)
+
+    def portable(self, path: Path, partial: Path, item: MeshItem) -> str:
+        """The mesh path as stored: relative to OUT for meshes the dataset carries."""
+        try:
+            rel = path.relative_to(partial / "source")
+            return f"sources/{item.key}/{rel}"
+        except ValueError:
+            return str(path)
+
+    def fail(self, item: MeshItem, exc: BaseException) -> None:
+        reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, (meshprep.MeshError, RenderError)) else str(exc)
+        record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
+                  "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
+                  "reason": reason}
+        with self.lock:
+            mf.append_line(self.out / "failures.jsonl", record)
+            self.summary.failed += 1
+            self.summary.failures.append(record)
+        shutil.rmtree(self.out / ".partial" / f"{item.synset}_{item.model_id}", ignore_errors=True)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, workers: int = 1) -> Summary:
+        start = time.perf_counter()
+        done = self.prepare_out()
+        (self.out / "failures.jsonl").unlink(missing_ok=True)  # failures of this run only; retried
+        todo = [i for i in self.items if i.key not in done]
+        self.summary.skipped = len(self.items) - len(todo)
+        views = int(self.config["views"])
+        bar = tqdm(total=len(todo), unit="inst", disable=not self.progress, dynamic_ncols=True,
+                   desc="generate", file=sys.stderr)
+
+        def task(item: MeshItem) -> None:
+            try:
+                timings = self.make(item)
+            except Exception as exc:  # every failure is recorded; the run goes on
+                self.fail(item, exc)
+            else:
+                with self.lock:
+                    self.summary.made += 1
+                    self.summary.views += views
+                    for k, v in timings.items():
+                        self.summary.phases[k] = self.summary.phases.get(k, 0.0) + v
+                    mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **timings})
+            with self.lock:
+                elapsed = time.perf_counter() - start
+                bar.set_postfix(views_s=f"{self.summary.views / max(elapsed, 1e-9):.2f}",
+                                failed=self.summary.failed)
+                bar.update(1)
+
+        (self.out / ".logs").mkdir(exist_ok=True)
+        try:
+            if workers <= 1:
+                for item in todo:
+                    task(item)
+            else:
+                with ThreadPoolExecutor(max_workers=workers) as pool:
+                    list(pool.map(task, todo))
+        finally:
+            bar.close()
+            for proc in self.workers:
+                proc.close()
+        self.write_splits_and_counts()
+        shutil.rmtree(self.out / ".partial", ignore_errors=True)
+        self.summary.seconds = time.perf_counter() - start
+        return self.summary
+
+    def write_splits_and_counts(self) -> None:
+        records = mf.read_lines(self.out / "manifest.jsonl")
+        (self.out / "splits").mkdir(exist_ok=True)
+        per_split = {s: sorted(f"{r['synset']}/{r['model_id']}" for r in records if r["split"] == s)
+                     for s in SPLITS}
+        for split, keys in per_split.items():
+            mf.write_atomic(self.out / "splits" / f"{split}.txt", "".join(k + "\n" for k in keys))
+        counts = {"instances": len(records), "views": sum(r["views"] for r in records),
+                  "per_split": {s: len(k) for s, k in per_split.items()},
+                  "per_category": {}}
+        for r in records:
+            counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
+        record = dataset_record(self.config, counts)
+        mf.write_atomic(self.out / "dataset.json", json.dumps(record, indent=1, sort_keys=True) + "\n")

@@ -1,0 +1,91 @@
+"""Jobs: everything random about an instance is decided here, so a job file fully
+determines its images.
+
+A job (the JSON contract read by ``blender_scripts/worker.py``)::
+
+    {
+      "version": 1,
+      "key": "<synset>/<model_id>",
+      "mesh": {"path": "/abs/model.obj"},
+      "nocs": {"centre": [x, y, z], "diagonal": d},
+      "render": {"width": W, "height": H, "samples": 16, "denoise": "fast"|"accurate"|"none",
+                 "max_bounces": 3, "layers": K, "threads": T, "seed": S, "rgb": true},
+      "world": {"color": [r, g, b], "strength": s},
+      "views": [{"index": i, "K": 3x3, "world_to_camera": 4x4 (OpenCV),
+                 "lights": [{"matrix_world": 4x4, "energy": W, "size": m, "color": [r, g, b]}]}],
+      "raw_dir": "/abs/folder/for/raw/renders"
+    }
+
+Random streams are separate per purpose (cameras, lights, backgrounds) and
+seeded from (seed, instance key), so the result of an instance does not
+depend on which other instances are in the run, on their order or on the
+number of workers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from . import cameras
+from .meshprep import PreparedMesh
+from .sources.items import MeshItem
+
+JOB_VERSION = 1
+
+
+def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
+    digest = hashlib.sha256(f"{seed}/{key}/{purpose}".encode()).digest()
+    return np.random.default_rng(int.from_bytes(digest[:8], "big"))
+
+
+def intrinsics(config: dict) -> cameras.Intrinsics:
+    return cameras.Intrinsics(int(config["width"]), int(config["height"]), float(config["fx"]),
+                              float(config["fy"]), float(config["cx"]), float(config["cy"]))
+
+
+def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
+              background=None) -> tuple[dict, list[dict], list]:
+    """The job of one instance, per-view metadata, and per-view background images.
+
+    Returns (job, views_meta, backgrounds) where views_meta[i] holds the
+    sampled azimuth/elevation/distance and the background spec (JSON-able),
+    and backgrounds[i] is the (H, W, 3) float32 linear background or None.
+    """
+    seed = int(config["seed"])
+    intr = intrinsics(config)
+    cam_rng = stream(seed, item.key, "cameras")
+    light_rng = stream(seed, item.key, "lights")
+    bg_rng = stream(seed, item.key, "backgrounds")
+    views, meta, images = [], [], []
+    for index in range(int(config["views"])):
+        cam = cameras.sample_view(cam_rng, intr, config, mesh.diagonal, mesh.centre)
+        lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"],
+                                         mesh.diagonal, config)
+        views.append({"index": index, "K": intr.K.tolist(),
+                      "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights})
+        view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
+        image = None
+        if background is not None:
+            spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height)
+            view_meta["background"] = spec
+            if warnings:
+                view_meta["background_warnings"] = warnings
+        meta.append(view_meta)
+        images.append(image)
+    render_seed = int.from_bytes(hashlib.sha256(f"{seed}/{item.key}/render".encode()).digest()[:4], "big")
+    job = {
+        "version": JOB_VERSION,
+        "key": item.key,
+        "mesh": {"path": str(mesh.obj_path)},
+        "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
+        "render": {"width": intr.width, "height": intr.height, "samples": int(config["samples"]),
+                   "denoise": config["denoise"], "max_bounces": int(config["max_bounces"]),
+                   "layers": int(config["layers"]), "threads": int(config.get("threads", 0)),
+                   "seed": render_seed, "rgb": True},
+        "world": dict(config["world"]),
+        "views": views,
+        "raw_dir": str(raw_dir),
+    }
+    return job, meta, images

@@ -1,0 +1,121 @@
+"""Blender worker processes: start ``blender_scripts/worker.py``, hand it job files,
+wait for its answers with a timeout, restart it after a crash or a hang.
+
+One process renders many instances (a fresh scene per job, BVH kept between the
+views of a job), so ``import bpy`` is paid once per worker, not per view.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+WORKER_SCRIPT = Path(__file__).resolve().parent.parent / "blender_scripts" / "worker.py"
+
+
+class RenderError(RuntimeError):
+    """A job the worker could not finish: error text, crash or timeout."""
+
+
+class WorkerProcess:
+    """One Blender worker. ``run(job_path, timeout)`` -> the worker's timings dict."""
+
+    def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None):
+        self.log_path = Path(log_path)
+        self.threads = threads
+        self.memory_limit_mb = memory_limit_mb
+        self.proc: subprocess.Popen | None = None
+        self._buffer = b""
+
+    def start(self) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_path, "ab")
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+
+        def limit():  # in the child: own process group (killable as a whole), optional memory cap
+            os.setsid()
+            if self.memory_limit_mb:
+                import resource
+                cap = self.memory_limit_mb * 1024 * 1024
+                resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+        self.proc = subprocess.Popen([sys.executable, str(WORKER_SCRIPT)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=log, env=env, preexec_fn=limit)
+        log.close()
+        self._buffer = b""
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def run(self, job_path: Path, timeout: float) -> dict:
+        if not self.alive():
+            self.start()
+        assert self.proc and self.proc.stdin and self.proc.stdout
+        try:
+            self.proc.stdin.write((str(job_path) + "\n").encode())
+            self.proc.stdin.flush()
+        except BrokenPipeError:
+            self.kill()
+            raise RenderError(f"Blender worker died before taking the job (log: {self.log_path})")
+        line = self._read_line(timeout)
+        answer = json.loads(line)
+        if not answer.get("ok"):
+            raise RenderError(answer.get("error", "unknown error in the Blender worker"))
+        return answer.get("timings", {})
+
+    def _read_line(self, timeout: float) -> bytes:
+        deadline = time.monotonic() + timeout
+        fd = self.proc.stdout.fileno()
+        while b"\n" not in self._buffer:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.kill()
+                raise RenderError(f"timed out after {timeout:.0f} s (--timeout); worker killed")
+            ready, _, _ = select.select([fd], [], [], min(left, 1.0))
+            if not ready:
+                continue
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                code = self.proc.wait()
+                self.proc = None
+                reason = f"signal {-code}" if code < 0 else f"exit code {code}"
+                raise RenderError(f"Blender worker crashed ({reason}); last lines of {self.log_path}: "
+                                  + tail(self.log_path))
+            self._buffer += chunk
+        line, self._buffer = self._buffer.split(b"\n", 1)
+        return line
+
+    def kill(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        self.proc.wait()
+        self.proc = None
+
+    def close(self) -> None:
+        if self.alive():
+            try:
+                self.proc.stdin.write(b"\n")
+                self.proc.stdin.close()
+                self.proc.wait(timeout=10)
+            except Exception:
+                self.kill()
+        self.proc = None
+
+
+def tail(path: Path, lines: int = 3) -> str:
+    try:
+        text = Path(path).read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return "(no log)"
+    return " | ".join(text[-lines:])

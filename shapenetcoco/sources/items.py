@@ -1,0 +1,35 @@
+"""What a mesh source yields: one ``MeshItem`` per instance to render."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+SAFE_ID = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_id(text: str) -> str:
+    """A model id usable as one folder name: no separators, no '..', no leading dot."""
+    cleaned = SAFE_ID.sub("_", text).strip("._") or "model"
+    return cleaned[:120]
+
+
+@dataclass(frozen=True)
+class MeshItem:
+    """One instance: its category, its id, and where its mesh comes from.
+
+    ``path`` is the mesh file for ShapeNet and mesh folders; for the procedural
+    source it is None and ``procedural`` holds (category, index, seed).
+    """
+
+    category: str
+    synset: str
+    model_id: str
+    path: Path | None = None
+    procedural: tuple[str, int, int] | None = field(default=None)
+
+    @property
+    def key(self) -> str:
+        """"<synset>/<model_id>", the name used in splits and the manifest."""
+        return f"{self.synset}/{self.model_id}"
