@@ -184,6 +184,11 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
     if limit is not None and limit < 1:
         raise ArgError("--limit", f"must be >= 1, got {limit}")
 
+    try:
+        fractions = splits.parse_fractions(split_text)
+    except splits.SplitError as exc:
+        raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
+
     # sources
     if shapenet_dir is not None and mesh_dir is not None:
         raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
@@ -262,10 +267,6 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
             raise ArgError("--split-file", "names none of the instances found")
         split_desc = {"file": str(Path(split_file).resolve())}
     else:
-        try:
-            fractions = splits.parse_fractions(split_text)
-        except splits.SplitError as exc:
-            raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
         split_of = splits.assign_by_hash(keys, fractions)
         split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}
 

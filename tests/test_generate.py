@@ -1,0 +1,175 @@
+"""The generate command end to end: layout, RGB and background, determinism, resume,
+broken inputs, bad arguments."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy import ndimage
+
+from conftest import ROOT, SMALL, instances, run_cli
+from shapenetcoco.io.exr import read_channels
+from shapenetcoco.sources.backgrounds import linear_to_srgb, open_source
+
+CONTRACT = ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",
+            "CameraPose.json")
+
+
+def checksums(out: Path) -> dict:
+    return {f"{r['synset']}/{r['model_id']}": r["files"] for r in instances(out)}
+
+
+def test_layout_and_records(procedural_dataset):
+    out = procedural_dataset
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["seed"] == 5 and meta["variant"] == "coco"
+    assert meta["versions"]["bpy"] == "5.0.1"
+    assert meta["counts"]["instances"] == 3 and meta["counts"]["views"] == 9
+    assert meta["intrinsics"]["width"] == 96
+    listed = set()
+    for split in ("train", "val", "test"):
+        listed |= {(split, line) for line in (out / "splits" / f"{split}.txt").read_text().split()}
+    assert len({key for _, key in listed}) == len(listed) == 3  # disjoint and complete
+    for record in instances(out):
+        assert (record["split"], f"{record['synset']}/{record['model_id']}") in listed
+        folder = out / record["split"] / record["synset"] / record["model_id"]
+        names = sorted(p.name for p in folder.iterdir())
+        assert names == sorted(f"frame_{i:08d}_{t}" for i in range(3) for t in CONTRACT)
+        for rel, info in record["files"].items():
+            data = (out / rel).read_bytes()
+            assert hashlib.sha256(data).hexdigest() == info["sha256"] and len(data) == info["bytes"]
+        assert (out / "sources" / record["synset"] / record["model_id"] / "model.obj").is_file()
+    assert not (out / ".partial").exists()
+
+
+def test_color_and_background(procedural_dataset):
+    """Object pixels are shaded, pixels away from the object are the recorded background."""
+    record = instances(procedural_dataset)[0]
+    folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
+    meta = json.loads((procedural_dataset / "dataset.json").read_text())
+    source = open_source(meta["config"]["background"])
+    for index in range(record["views"]):
+        pose = json.loads((folder / f"frame_{index:08d}_CameraPose.json").read_text())
+        color = np.asarray(Image.open(folder / f"frame_{index:08d}_Color_00.png")).astype(int)
+        mask = read_channels(folder / f"frame_{index:08d}_Layers.exr")["mask_00.Y"] > 0.5
+        background = source.load(pose["background"], pose["width"], pose["height"])
+        expect = np.round(linear_to_srgb(background) * 255).astype(int)
+        far = ~ndimage.binary_dilation(mask, iterations=3)
+        assert np.abs(color[far] - expect[far]).max() <= 1
+        inner = ndimage.binary_erosion(mask, iterations=2)
+        if inner.sum() > 10:  # the object is drawn over the background
+            assert np.abs(color[inner] - expect[inner]).mean() > 3
+
+
+def test_unity_pose_round_trip(procedural_dataset):
+    from shapenetcoco.cameras import from_unity
+
+    record = instances(procedural_dataset)[0]
+    folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
+    pose = json.loads((folder / "frame_00000000_CameraPose.json").read_text())
+    np.testing.assert_allclose(from_unity(pose), pose["world_to_camera"], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.inv(pose["world_to_camera"]), pose["camera_to_world"], atol=1e-9)
+
+
+def test_same_seed_same_dataset(procedural_dataset, tmp_path):
+    again = tmp_path / "again"
+    run_cli("generate", again, "--limit", "1", "--views", "3", "--seed", "5", "--workers", "2", *SMALL, check=0)
+    assert checksums(again) == checksums(procedural_dataset)
+    other = tmp_path / "other"
+    run_cli("generate", other, "--limit", "1", "--views", "3", "--seed", "6", "--categories", "cars",
+            *SMALL, check=0)
+    assert not set(checksums(other)) & set(checksums(procedural_dataset))
+
+
+def test_resume_after_kill_matches_uninterrupted(tmp_path):
+    args = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "11", *SMALL]
+    full = tmp_path / "full"
+    run_cli("generate", full, *args, check=0)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(killed), *args],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    manifest = killed / "manifest.jsonl"
+    while time.time() < deadline:
+        if manifest.exists() and manifest.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = len(instances(killed))
+    assert 1 <= done_before < 4, "the kill should land mid-run"
+    for record in instances(killed):  # nothing listed is partial
+        folder = killed / record["split"] / record["synset"] / record["model_id"]
+        assert len(list(folder.iterdir())) == 2 * len(CONTRACT)
+    result = run_cli("generate", killed, *args, check=0)
+    assert f"skipped {done_before}" in result.stderr
+    assert checksums(killed) == checksums(full)
+    assert not (killed / ".partial").exists()
+
+
+def test_broken_meshes_fail_alone(tmp_path, real_meshes):
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    (folder / "garbage.obj").write_bytes(os.urandom(2000))
+    (folder / "empty.obj").write_text("")
+    (folder / "only_vertices.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    (folder / "nan.obj").write_text("v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (folder / "point.obj").write_text("v 1 1 1\nv 1 1 1\nv 1 1 1\nf 1 2 3\n")
+    (folder / "good.obj").write_text((real_meshes / "planes.obj").read_text())
+    out = tmp_path / "out"
+    result = run_cli("generate", out, "--meshes", folder, "--category", "chairs", "--views", "1", *SMALL)
+    assert result.returncode == 1, result.stderr
+    made = {r["model_id"] for r in instances(out)}
+    assert made == {"good"}
+    failures = {json.loads(l)["model_id"]: json.loads(l)["reason"]
+                for l in (out / "failures.jsonl").read_text().splitlines()}
+    assert set(failures) == {"garbage", "empty", "only_vertices", "nan", "point"}
+    assert "NaN" in failures["nan"] and "zero-size" in failures["point"]
+    assert "failed" in result.stderr and "failures.jsonl" in result.stderr
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--meshes", "/nonexistent", "--category", "chairs"], "--meshes"),
+    (["--categories", "dragons"], "--categories"),
+    (["--views", "0"], "--views"),
+    (["--width", "0"], "--width"),
+    (["--variant", "fancy"], "--variant"),
+    (["--split", "0.5,0.5,0.5"], "--split"),
+    (["--distance", "0.1,0.2"], "--distance"),
+    (["--backgrounds", "EMPTY"], "--backgrounds"),
+    (["--shapenet", "EMPTY"], "--shapenet"),
+])
+def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    args = [str(empty) if a == "EMPTY" else a for a in args]
+    result = run_cli("generate", tmp_path / "out", *args, "--no-progress")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], result.stderr
+    assert not (tmp_path / "out" / "manifest.jsonl").exists()
+
+
+def test_shapenet_layouts(tmp_path, real_meshes):
+    """v1 and v2 folder layouts are found; ids are the model folders."""
+    root = tmp_path / "ShapeNetCore"
+    v1 = root / "02958343" / "aaa111"
+    v2 = root / "02958343" / "bbb222" / "models"
+    for folder, name in ((v1, "model.obj"), (v2, "model_normalized.obj")):
+        folder.mkdir(parents=True)
+        (folder / name).write_text((real_meshes / "planes.obj").read_text())
+    out = tmp_path / "out"
+    run_cli("generate", out, "--shapenet", root, "--categories", "cars", "--views", "1", *SMALL, check=0)
+    assert {r["model_id"] for r in instances(out)} == {"aaa111", "bbb222"}
+    assert json.loads((out / "dataset.json").read_text())["config"]["source"]["version"] == "mixed"
