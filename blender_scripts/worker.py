@@ -74,7 +74,7 @@ def setup_render(scene, settings: dict) -> None:
     render.use_persistent_data = True
     render.use_compositing = False
     render.use_sequencer = False
-    threads = int(settings.get("threads", 0))
+    threads = int(os.environ.get("SHAPENETCOCO_THREADS", "0") or 0)
     render.threads_mode = "FIXED" if threads > 0 else "AUTO"
     if threads > 0:
         render.threads = threads
@@ -345,6 +345,61 @@ def read_hits(path: str) -> np.ndarray:
 # --------------------------------------------------------------------------- job
 
 
+def read_passes(path: str) -> dict:
+    """``pass.channel`` -> (H, W) float32 of a Cycles multilayer EXR."""
+    out = {}
+    with OpenEXR.File(path, separate_channels=True) as f:
+        for part in f.parts:
+            for name, channel in part.channels.items():
+                out[name.split(".", 1)[1]] = np.asarray(channel.pixels, dtype=np.float32)
+    return out
+
+
+def peel_per_layer(scene, cam, views, raw, width, height, count_image) -> float:
+    """Naive baseline (benchmarks only): one render per peel layer until a layer is empty.
+
+    Layer k is selected by a constant count image of k + 1 (so the "last" AOVs
+    gate on Transparent Depth == k); the layers are then combined in numpy
+    into the same outputs as the two-render path.
+    """
+    seconds = 0.0
+    for view in views:
+        place_camera(cam, view, width, height)
+        layers = []
+        while True:
+            k = len(layers)
+            path = os.path.join(raw, f"count_k{k:04d}_{view['index']:04d}.exr")
+            write_count_exr(path, np.full((height, width), k + 1, np.float32))
+            count_image.filepath = path
+            count_image.reload()
+            out = os.path.join(raw, f"layer_{view['index']:04d}_{k:04d}.exr")
+            seconds += render_to(scene, out, True)
+            passes = read_passes(out)
+            os.remove(out)
+            hit = passes["depth_last.X"] > 0
+            if not hit.any() or k >= MAX_TRANSPARENT_BOUNCES:
+                break
+            layers.append((hit, passes))
+        hits = np.zeros((height, width), np.float32)
+        combined = {f"ViewLayer.{name}": np.zeros((height, width), np.float32) for name in
+                    ("nocs_last.R", "nocs_last.G", "nocs_last.B", "depth_last.X", "albedo_last.R",
+                     "albedo_last.G", "albedo_last.B", "nocs_0.R", "nocs_0.G", "nocs_0.B", "depth_0.X")}
+        for k, (hit, passes) in enumerate(layers):
+            hits += hit
+            for name in ("nocs_last.R", "nocs_last.G", "nocs_last.B", "depth_last.X", "albedo_last.R",
+                         "albedo_last.G", "albedo_last.B"):
+                combined[f"ViewLayer.{name}"][hit] = passes[name][hit]
+                if k == 0 and not name.startswith("albedo"):
+                    first = name.replace("last", "0")
+                    combined[f"ViewLayer.{first}"][hit] = passes[name][hit]
+        combined["ViewLayer.hits.X"] = hits
+        header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(header, combined) as f:
+            f.write(os.path.join(raw, f"peel_{view['index']:04d}.exr"))
+    return seconds
+
+
+
 def render_to(scene, path: str, multilayer: bool) -> float:
     settings = scene.render.image_settings
     settings.media_type = "MULTI_LAYER_IMAGE" if multilayer else "IMAGE"
@@ -410,6 +465,9 @@ def run_job(job: dict) -> dict:
     set_peel_quality(scene)
     timings["setup"] += time.perf_counter() - t1
 
+    if settings.get("peel_mode", "two_pass") == "per_layer":
+        timings["peel"] += peel_per_layer(scene, cam, views, raw, width, height, count_image)
+        views = []
     for view in views:
         place_camera(cam, view, width, height)
         first = os.path.join(raw, f"peel0_{view['index']:04d}.exr")

@@ -153,6 +153,7 @@ class Generator:
         if proc is None:
             index = len(self.workers)
             proc = WorkerProcess(self.out / ".logs" / f"worker{index}.log",
+                                 threads=int(self.config.get("threads", 0)),
                                  memory_limit_mb=self.config.get("memory_limit_mb"))
             self.local.proc = proc
             with self.lock:

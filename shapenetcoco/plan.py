@@ -9,12 +9,15 @@ A job (the JSON contract read by ``blender_scripts/worker.py``)::
       "mesh": {"path": "/abs/model.obj"},
       "nocs": {"centre": [x, y, z], "diagonal": d},
       "render": {"width": W, "height": H, "samples": 16, "denoise": "fast"|"accurate"|"none",
-                 "max_bounces": 3, "layers": K, "threads": T, "seed": S, "rgb": true},
+                 "max_bounces": 3, "layers": K, "seed": S, "rgb": true},
       "world": {"color": [r, g, b], "strength": s},
       "views": [{"index": i, "K": 3x3, "world_to_camera": 4x4 (OpenCV),
                  "lights": [{"matrix_world": 4x4, "energy": W, "size": m, "color": [r, g, b]}]}],
       "raw_dir": "/abs/folder/for/raw/renders"
     }
+
+Render threads are not part of a job (they change speed, not images): the
+worker takes them from the SHAPENETCOCO_THREADS environment variable.
 
 Random streams are separate per purpose (cameras, lights, backgrounds) and
 seeded from (seed, instance key), so the result of an instance does not
@@ -82,8 +85,7 @@ def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
         "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
         "render": {"width": intr.width, "height": intr.height, "samples": int(config["samples"]),
                    "denoise": config["denoise"], "max_bounces": int(config["max_bounces"]),
-                   "layers": int(config["layers"]), "threads": int(config.get("threads", 0)),
-                   "seed": render_seed, "rgb": True},
+                   "layers": int(config["layers"]), "seed": render_seed, "rgb": True},
         "world": dict(config["world"]),
         "views": views,
         "raw_dir": str(raw_dir),

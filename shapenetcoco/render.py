@@ -38,6 +38,8 @@ class WorkerProcess:
         log = open(self.log_path, "ab")
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
+        if self.threads:
+            env["SHAPENETCOCO_THREADS"] = str(self.threads)
 
         def limit():  # in the child: own process group (killable as a whole), optional memory cap
             os.setsid()
