@@ -44,8 +44,14 @@ def furniture_dir() -> Path:
     target.mkdir(parents=True, exist_ok=True)
     debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
     if not debs:
-        subprocess.run(["apt-get", "download", "sweethome3d-furniture"], cwd=ASSETS, check=True,
-                       capture_output=True)
+        fetch = ["apt-get", "download", "sweethome3d-furniture"]
+        if subprocess.run(fetch, cwd=ASSETS, capture_output=True).returncode != 0:
+            # a fresh machine may have no package lists yet
+            subprocess.run(["apt-get", "update", "-qq"], capture_output=True)
+            done = subprocess.run(fetch, cwd=ASSETS, capture_output=True, text=True)
+            if done.returncode != 0:
+                pytest.fail("cannot fetch Debian's sweethome3d-furniture (real test meshes): "
+                            f"{done.stderr.strip()}; or set SHAPENETCOCO_SH3D to an unpacked copy")
         debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
     subprocess.run(["dpkg", "-x", str(debs[0]), str(target)], check=True)
     return next(target.rglob("Scopia.sh3f")).parent
