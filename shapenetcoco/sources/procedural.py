@@ -278,7 +278,7 @@ def _cap_uv(points: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _loft(rings, start_apex=None, end_apex=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed mesh through cross-section rings.
 
-    rings: (k, n, 3) points, k >= 1 rings of n >= 3 points each, every ring a
+    rings: (k, n, 3) points, k >= 2 rings (k >= 1 with an apex) of n >= 3 points, every ring a
     star-shaped polygon traversed in the same rotational sense. The ends are
     closed by an apex point (3,) if given, otherwise by a flat cap (a fan from
     vertex 0 for n == 4, from the ring centroid otherwise).
@@ -313,13 +313,12 @@ def _loft(rings, start_apex=None, end_apex=None) -> tuple[np.ndarray, np.ndarray
         c, d = (i + 1) * n + jn, (i + 1) * n + j
         ua, ub = u[j], u[j + 1]
         va, vb = np.full(n, v_ring[i]), np.full(n, v_ring[i + 1])
+        pa, pb = np.stack([ua, va], 1), np.stack([ub, va], 1)
+        pc, pd = np.stack([ub, vb], 1), np.stack([ua, vb], 1)
         faces.append(np.stack([a, b, c], axis=1))
-        uvs.append(np.stack([np.stack([ua, va], 1), np.stack([ub, va], 1), np.stack([ub, vb], 1)], 1))
+        uvs.append(_region(np.stack([pa, pb, pc], 1), _SIDE))
         faces.append(np.stack([a, c, d], axis=1))
-        uvs.append(np.stack([np.stack([ua, va], 1), np.stack([ub, vb], 1), np.stack([ua, vb], 1)], 1))
-    side_uv = [_region(x, _SIDE) for x in uvs]
-    faces_side = faces
-    faces, uvs = list(faces_side), side_uv
+        uvs.append(_region(np.stack([pa, pc, pd], 1), _SIDE))
 
     def apex(ring_i: int, point, first: bool) -> None:
         nonlocal nv
@@ -327,7 +326,7 @@ def _loft(rings, start_apex=None, end_apex=None) -> tuple[np.ndarray, np.ndarray
         idx = nv
         nv += 1
         base = ring_i * n
-        vr, va = (v_ring[ring_i], 0.0) if first else (v_ring[ring_i], 1.0)
+        vr, va = v_ring[ring_i], (0.0 if first else 1.0)
         um = 0.5 * (u[j] + u[j + 1])
         if first:
             tri = np.stack([base + jn, base + j, np.full(n, idx)], 1)
@@ -606,10 +605,14 @@ def _jitter(rng, rgb, amount=0.06) -> tuple[float, float, float]:
     return tuple(float(x) for x in c)
 
 
-def _painter(fn, **kw) -> Callable:
-    """Bind a pattern function's colours and a noise seed; the result is a painter."""
+def _painter(fn, seed: int, **kw) -> Callable:
+    """Bind a pattern function's colours and noise seed: ``painter(tile_px, pad_px) -> image``.
+
+    The pattern function is called as ``fn(regions, rng, tile_px, **kw)`` and
+    returns a (tile_px, tile_px, 3) float image in [0, 1].
+    """
     def paint(ts: int, pad: int) -> np.ndarray:
-        return fn(_Regions(ts, pad), np.random.default_rng(kw["seed"]), ts, **{k: v for k, v in kw.items() if k != "seed"})
+        return fn(_Regions(ts, pad), np.random.default_rng(seed), ts, **kw)
     return paint
 
 
@@ -692,12 +695,12 @@ def _pat_trim(R, rng, ts, color):
 
 
 def _pat_wood(R, rng, ts, color, dark):
-    """Wood grain along the part on the side, end-grain rings on the caps."""
+    """Wood grain: along the part on the side surface, across each cap."""
     warp = _noise(rng, ts, (3, 8))
     freq = rng.uniform(10.0, 22.0)
     grain = 0.5 + 0.5 * np.sin(2 * math.pi * (R.su * freq + 1.5 * warp))
-    rings = 0.5 + 0.5 * np.sin(2 * math.pi * (R.r * freq * 0.5 + 0.4 * warp))
-    t = np.where(R.side, grain, rings) ** 3
+    flat = 0.5 + 0.5 * np.sin(2 * math.pi * (R.cu * freq * 0.5 + 0.08 * np.sin(3 * R.cv) + 1.2 * warp))
+    t = np.where(R.side, grain, flat) ** 3
     img = _mix(_col(color)[0, 0], _col(dark)[0, 0], 0.75 * t)
     return img * _grain(R, rng, ts, 0.05)[..., None]
 
@@ -728,8 +731,8 @@ def _pat_metal(R, rng, ts, color, bands):
 
 def _pat_plastic(R, rng, ts, color):
     """Moulded plastic: flat colour with a fine dot texture and speckle."""
-    dots = (np.hypot(np.mod(R.u * 24, 1.0) - 0.5, np.mod(R.v * 24, 1.0) - 0.5) < 0.22).astype(float)
-    return _col(color) * (0.92 + 0.1 * dots)[..., None] * _grain(R, rng, ts, 0.05)[..., None]
+    dots = (np.hypot(np.mod(R.u * 20, 1.0) - 0.5, np.mod(R.v * 20, 1.0) - 0.5) < 0.25).astype(float)
+    return _col(color) * (0.8 + 0.25 * dots)[..., None] * _grain(R, rng, ts, 0.06)[..., None]
 
 
 def _pat_checker(R, rng, ts, color, other, n):
@@ -850,10 +853,10 @@ def _build_car(rng) -> tuple[list[Part], dict]:
     """Car: body loft, cabin (tapered, sloped), 4 wheels, lamps, optional grille/spoiler/rack/bed."""
     styles = list(_CAR_STYLE_P)
     style = styles[int(rng.choice(len(styles), p=np.array([_CAR_STYLE_P[s] for s in styles])))]
-    P = _CAR_STYLES[style]
+    spec = _CAR_STYLES[style]
 
     def U(key):
-        lo, hi = P[key]
+        lo, hi = spec[key]
         return float(rng.uniform(lo, hi))
 
     L, W, c, h, ch = U("L"), U("W"), U("clear"), U("h"), U("ch")
@@ -1004,7 +1007,10 @@ def _chair_materials(rng, frame_kind: str, seat_kind: str) -> dict:
                           (0.9, 0.9, 0.88))[int(rng.integers(4))], 0.05)
     fabric = _hsv(rng.random(), rng.uniform(0.15, 0.75), rng.uniform(0.25, 0.85))
     accent = _hsv(rng.random(), rng.uniform(0.3, 0.9), rng.uniform(0.2, 0.9))
-    plastic = _random_bright(rng) if rng.random() < 0.6 else _jitter(rng, ((0.92,) * 3, (0.1,) * 3)[int(rng.integers(2))])
+    if rng.random() < 0.6:
+        plastic = _random_bright(rng)
+    else:
+        plastic = _jitter(rng, ((0.92,) * 3, (0.1,) * 3)[int(rng.integers(2))])
 
     def make(kind):
         if kind == "wood":
@@ -1052,12 +1058,15 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
     inset = float(rng.uniform(0.0, 0.05))
     parts: list[Part] = []
 
-    # Seat (flat box or rounded slab) and optional cushion.
+    # Seat (flat box or rounded slab) and optional cushion. ``corner`` pulls legs and
+    # back posts inwards so they stay under a rounded seat's corners.
     if rng.random() < 0.4 or base_kind == "pedestal":
-        parts.append(beam("seat", "seat", [0, sh - st, 0], [0, sh, 0], sw, sd, _X,
-                          power=float(rng.uniform(3.0, 8.0)), n=20))
+        power = float(rng.uniform(3.0, 8.0))
+        parts.append(beam("seat", "seat", [0, sh - st, 0], [0, sh, 0], sw, sd, _X, power=power, n=20))
+        corner = 0.95 * 2.0 ** (-1.0 / power)
     else:
         parts.append(box("seat", "seat", [0, sh - st / 2, 0], [sw, st, sd]))
+        corner = 1.0
     seat_top = sh
     if rng.random() < 0.3 and seat_kind != "fabric":
         ct = float(rng.uniform(0.03, 0.07))
@@ -1066,7 +1075,7 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
         seat_top = sh + ct
 
     # Legs / base.
-    hx, hz = sw / 2 - inset - lt / 2, sd / 2 - inset - lt / 2
+    hx, hz = (sw / 2 - inset - lt / 2) * corner, (sd / 2 - inset - lt / 2) * corner
     legs: list[tuple[np.ndarray, np.ndarray]] = []
     if base_kind == "four_legs":
         splay = math.tan(math.radians(float(rng.uniform(0.0, 10.0)))) if rng.random() < 0.4 else 0.0
@@ -1120,13 +1129,12 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
             parts.append(beam(f"base_spoke_{i}", "base", [0, hub_y, 0], tip, 0.045, 0.03,
                               np.cross(_Y, d), w1=0.03, d1=0.025))
             tang = np.cross(_Y, d)
-            cw = float(0.022)
             ctr = tip * [1, 0, 1] + [0.0, rc, 0.0]
-            parts.append(cylinder(f"caster_{i}", "base", ctr - tang * cw / 2, ctr + tang * cw / 2, rc, n=12))
+            parts.append(cylinder(f"caster_{i}", "base", ctr - tang * 0.011, ctr + tang * 0.011, rc, n=12))
 
     # Back.
     pt = lt if base_kind != "pedestal" else float(rng.uniform(0.02, 0.04))
-    zb = sd / 2 - inset - pt / 2
+    zb = (sd / 2 - inset - pt / 2) * corner
     up = np.array([0.0, math.cos(recline), math.sin(recline)])
     normal = np.array([0.0, -math.sin(recline), math.cos(recline)])
     origin = np.array([0.0, seat_top, zb])
@@ -1134,7 +1142,7 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
     def back_point(x, t):
         return origin + [x, 0.0, 0.0] + up * (t * bh)
 
-    post_x = sw / 2 - inset - pt / 2
+    post_x = (sw / 2 - inset - pt / 2) * corner
     posts = back_kind != "solid" or rng.random() < 0.4
     gap = 0.0
     if back_kind == "solid":
@@ -1152,10 +1160,11 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
                               back_point(0, (gap + 0.1) / bh) + normal * bt,
                               0.05, 0.02, _X))
             posts = False
-    if posts:
+    if posts:  # along the back plane, from the seat's underside to the top of the back
+        below = (seat_top - (sh - st)) / up[1]
         for i, sx in enumerate((-1.0, 1.0)):
-            parts.append(_leg(f"back_post_{i}", "frame", back_point(sx * post_x, 1.0) + [0, -0.005, 0],
-                              origin + [sx * post_x, -st, 0.0], pt, 1.0, round_legs))
+            parts.append(_leg(f"back_post_{i}", "frame", back_point(sx * post_x, 1.0) - up * 0.005,
+                              origin + [sx * post_x, 0.0, 0.0] - up * below, pt, 1.0, round_legs))
     span = 2 * post_x - pt
     if back_kind in ("vertical_slats", "spindles"):
         rail_h = float(rng.uniform(0.04, 0.11))
@@ -1176,7 +1185,7 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
             w = min(float(rng.uniform(0.014, 0.028)), 0.6 * span / n)
         for i in range(n):
             x = -span / 2 + span * (i + 0.5) / n
-            a, b = back_point(x, t_bot), back_point(x, t_top + 0.01)
+            a, b = back_point(x, t_bot) - up * 0.01, back_point(x, t_top + 0.01)
             if back_kind == "vertical_slats":
                 parts.append(beam(f"back_slat_{i}", "frame", a, b, w, th, _X))
             else:
@@ -1205,7 +1214,7 @@ def _build_chair(rng) -> tuple[list[Part], dict]:
                               [sx * ax, seat_top + ha + at / 2, zf - 0.04], [sx * ax, seat_top + ha + at / 2, zback],
                               aw, at, _X))
 
-    return parts, _chair_materials(rng, frame_kind, seat_kind if seat_kind != frame_kind else frame_kind)
+    return parts, _chair_materials(rng, frame_kind, seat_kind)
 
 
 # --------------------------------------------------------------------------
@@ -1249,10 +1258,10 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
     """Airplane: fuselage, swept/tapered wings, h-tail, fin, engines (wing/rear/propellers)."""
     types = list(_PLANE_TYPES)
     kind = types[int(rng.choice(len(types), p=np.array([_PLANE_TYPES[t]["p"] for t in types])))]
-    T = _PLANE_TYPES[kind]
+    spec = _PLANE_TYPES[kind]
 
     def U(key):
-        lo, hi = T[key]
+        lo, hi = spec[key]
         return float(rng.uniform(lo, hi))
 
     L = 1.0
@@ -1284,7 +1293,7 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
         rings.append(_ring_superellipse([0.0, cy, -L / 2 + s * L], _X, _Y, r, r * hr, 20))
     parts = [_part("fuselage", "fuselage", _loft(rings, start_apex=[0.0, droop, -L / 2]))]
 
-    # Wings.
+    # Wing parameters (the span is fixed last, once the fore-aft extent is known).
     semi = 0.5 * L * U("span")
     sweep = math.radians(U("sweep"))
     taper = U("taper")
@@ -1295,35 +1304,8 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
     y_root = h_frac * R * hr
     dihedral = math.radians(float(rng.uniform(2.0, 7.0)) if h_frac < 0.3 else float(rng.uniform(-3.0, 1.0)))
     tc_root, tc_tip = float(rng.uniform(0.1, 0.15)), float(rng.uniform(0.08, 0.11))
-    # Keep the swept tip's trailing edge inside the fuselage length (span stays the largest extent).
-    max_tip = L / 2 - 0.02 - ct - z_root
-    if semi * math.tan(sweep) > max_tip:
-        sweep = math.atan(max(max_tip, 0.0) / semi)
     crank = kind == "airliner" and rng.random() < 0.6
-
-    def wing_le(f):
-        x = f * semi
-        return np.array([x, y_root + x * math.tan(dihedral), z_root + x * math.tan(sweep)])
-
-    def wing_chord(f):
-        return cr + (ct - cr) * f
-
-    if crank:
-        fk = float(rng.uniform(0.28, 0.4))
-        fs = [0.0, fk, 1.0]
-        chords = [wing_chord(fk) + (cr - wing_chord(fk)) * 1.0 + 0.25 * cr, wing_chord(fk), ct]
-    else:
-        fs = [0.0, 1.0]
-        chords = [cr, ct]
-    tcs = [tc_root + (tc_tip - tc_root) * f for f in fs]
-    right = lifting_surface("wing_right", "wing", [wing_le(f) for f in fs], chords, tcs, _Z, _Y)
-    parts += [_mirror_x(right, "wing_left"), right]
-    if kind in ("airliner", "bizjet") and rng.random() < 0.55:
-        tip = wing_le(1.0)
-        wh = ct * float(rng.uniform(0.7, 1.3))
-        wl = lifting_surface("winglet_right", "tail", [tip + [-0.002, -0.002, 0.0], tip + [0.0, wh, 0.6 * ct]],
-                             [ct, ct * 0.45], [0.09, 0.08], _Z, _X)
-        parts += [_mirror_x(wl, "winglet_left"), wl]
+    layout = spec["engines"][int(rng.choice(len(spec["engines"]), p=np.array(spec["ep"])))]
 
     # Vertical fin on the tail cone.
     cf = L * float(rng.uniform(0.12, 0.22))
@@ -1339,7 +1321,7 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
 
     # Horizontal tail: conventional on the tail cone or T-tail on top of the fin.
     t_tail = rng.random() < {"airliner": 0.1, "bizjet": 0.65, "prop": 0.25, "cargo": 0.5}[kind]
-    semi_h = semi * float(rng.uniform(0.28, 0.4))
+    semi_h = L * float(rng.uniform(0.14, 0.24))
     ch_root = L * float(rng.uniform(0.07, 0.13))
     sweep_h = math.radians(min(math.degrees(sweep) + float(rng.uniform(0.0, 10.0)), 45.0))
     if t_tail:
@@ -1352,38 +1334,75 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
         yh = cyh + 0.1 * rh_
     dih_h = math.radians(float(rng.uniform(0.0, 8.0)) if not t_tail else float(rng.uniform(-3.0, 2.0)))
     ht_tip = np.array([semi_h, yh + semi_h * math.tan(dih_h), zh + semi_h * math.tan(sweep_h)])
-    ht = lifting_surface("htail_right", "tail", [[0.0, yh, zh], ht_tip], [ch_root, ch_root * float(rng.uniform(0.35, 0.7))],
-                         [0.1, 0.09], _Z, _Y)
+    ht = lifting_surface("htail_right", "tail", [[0.0, yh, zh], ht_tip],
+                         [ch_root, ch_root * float(rng.uniform(0.35, 0.7))], [0.1, 0.09], _Z, _Y)
     parts += [_mirror_x(ht, "htail_left"), ht]
+    if layout == "nose":
+        r0, _ = profile(0.02)
+        parts += _propeller("prop_", "prop", [0.0, droop, -L / 2 + 0.01 * L], R * float(rng.uniform(2.0, 3.0)),
+                            int(rng.integers(2, 5)), 0.45 * R, rng, max(0.55 * R, r0))
 
-    # Engines.
-    layout = T["engines"][int(rng.choice(len(T["engines"]), p=np.array(T["ep"])))]
-    has_prop = False
+    # Wings: the span always exceeds the fore-aft extent (ShapeNet airplanes: X is the largest
+    # extent), and the swept tip's trailing edge stays inside that extent.
+    allz = np.concatenate([p.vertices[:, 2] for p in parts])
+    z_lo, z_hi = float(allz.min()), float(allz.max())
+    semi = max(semi, 0.52 * (z_hi - z_lo))
+    max_tip = z_hi - 0.01 * L - ct - z_root
+    if semi * math.tan(sweep) > max_tip:
+        sweep = math.atan(max(max_tip, 0.0) / semi)
+
+    def wing_le(f):
+        x = f * semi
+        return np.array([x, y_root + x * math.tan(dihedral), z_root + x * math.tan(sweep)])
+
+    def wing_chord(f):
+        return cr + (ct - cr) * f
+
+    if crank:
+        fk = float(rng.uniform(0.28, 0.4))
+        fs = [0.0, fk, 1.0]
+        chords = [1.25 * cr, wing_chord(fk), ct]     # straight leading edge, kinked trailing edge
+    else:
+        fs = [0.0, 1.0]
+        chords = [cr, ct]
+    tcs = [tc_root + (tc_tip - tc_root) * f for f in fs]
+    right = lifting_surface("wing_right", "wing", [wing_le(f) for f in fs], chords, tcs, _Z, _Y)
+    parts += [_mirror_x(right, "wing_left"), right]
+    if kind in ("airliner", "bizjet") and rng.random() < 0.55:
+        tip = wing_le(1.0)
+        wh = ct * float(rng.uniform(0.7, 1.3))
+        wl = lifting_surface("winglet_right", "tail", [tip + [-0.002, -0.002, 0.0], tip + [0.0, wh, 0.6 * ct]],
+                             [ct, ct * 0.45], [0.09, 0.08], _Z, _X)
+        parts += [_mirror_x(wl, "winglet_left"), wl]
+
+    # Engines: nacelles under the wings (with pylons or propellers) or on the rear fuselage.
+    nacelle_profile = ((0.0, 0.92), (0.06, 1.0), (0.35, 1.05), (0.75, 0.92), (1.0, 0.6))
+
+    def nacelle(name, x, y, z, re, le):
+        rings = [_ring_superellipse([x, y, z - le / 2 + fz * le], _X, _Y, re * rr, re * rr, 16)
+                 for fz, rr in nacelle_profile]
+        return _part(name, "engine", _loft(rings))
+
     if layout.startswith("wing"):
         count = 4 if layout.startswith("wing4") else 2
         prop = layout.endswith("prop")
-        has_prop = prop
         re = L * (float(rng.uniform(0.03, 0.045)) if count == 4 else float(rng.uniform(0.04, 0.065)))
         le = L * float(rng.uniform(0.12, 0.2))
         fr = [float(rng.uniform(0.28, 0.38))] + ([float(rng.uniform(0.58, 0.7))] if count == 4 else [])
-        xs = []
+        xs: list[float] = []
         for f in fr:
             x = max(f * semi, (xs[-1] + 2.6 * re) if xs else R + 1.6 * re)
             xs.append(min(x, 0.85 * semi))
-        k = 0
         prop_r = min(xs[0] - R, (xs[1] - xs[0]) / 2 if len(xs) > 1 else 1.0) - 0.008 * L
+        k = 0
         for x in xs:
             f = x / semi
             lep = wing_le(f)
-            c_loc = wing_chord(f)
-            t_loc = c_loc * (tc_root + (tc_tip - tc_root) * f)
+            t_loc = wing_chord(f) * (tc_root + (tc_tip - tc_root) * f)
             zc = lep[2] - (0.5 if not prop else 0.3) * le + le / 2
             yc = lep[1] - 0.5 * t_loc - re * (1.15 if not prop else 0.2)
             for sx in (1.0, -1.0):
-                nac = []
-                for fz, rr in ((0.0, 0.92), (0.06, 1.0), (0.35, 1.05), (0.75, 0.92), (1.0, 0.6)):
-                    nac.append(_ring_superellipse([sx * x, yc, zc - le / 2 + fz * le], _X, _Y, re * rr, re * rr, 16))
-                parts.append(_part(f"engine_{k}", "engine", _loft(nac)))
+                parts.append(nacelle(f"engine_{k}", sx * x, yc, zc, re, le))
                 if not prop:
                     parts.append(beam(f"pylon_{k}", "wing", [sx * x, yc + 0.6 * re, zc + 0.05 * le],
                                       [sx * x, lep[1] + 0.2 * t_loc, zc + 0.1 * le], 0.6 * le, 0.25 * re, _Z))
@@ -1400,17 +1419,9 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
         ye = cy_e + 0.3 * r_e
         xe = r_e + 1.5 * re
         for k, sx in enumerate((1.0, -1.0)):
-            nac = []
-            for fz, rr in ((0.0, 0.92), (0.06, 1.0), (0.35, 1.05), (0.75, 0.92), (1.0, 0.6)):
-                nac.append(_ring_superellipse([sx * xe, ye, ze - le / 2 + fz * le], _X, _Y, re * rr, re * rr, 16))
-            parts.append(_part(f"engine_{k}", "engine", _loft(nac)))
+            parts.append(nacelle(f"engine_{k}", sx * xe, ye, ze, re, le))
             parts.append(beam(f"pylon_{k}", "wing", [0.0, ye, ze + 0.1 * le], [sx * xe, ye, ze + 0.1 * le],
                               0.5 * le, 0.2 * re, _Z))
-    elif layout == "nose":
-        has_prop = True
-        r0, _ = profile(0.02)
-        parts += _propeller("prop_", "prop", [0.0, droop, -L / 2 + 0.01 * L], R * float(rng.uniform(2.0, 3.0)),
-                            int(rng.integers(2, 5)), 0.45 * R, rng, max(0.55 * R, r0))
 
     base = _jitter(rng, (0.95, 0.95, 0.95), 0.03) if rng.random() < 0.55 else (
         _jitter(rng, (0.78, 0.79, 0.81)) if rng.random() < 0.35 else _random_bright(rng))
@@ -1428,5 +1439,4 @@ def _build_airplane(rng) -> tuple[list[Part], dict]:
                            bands=int(rng.integers(2, 5))),
         "prop": _painter(_pat_metal, seed=_seed(rng), color=_jitter(rng, (0.15, 0.15, 0.16), 0.2), bands=3),
     }
-    del has_prop
     return parts, materials
