@@ -121,11 +121,13 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ArgError("OUT", f"{out} exists and is not a folder")
-    parent = out.resolve().parent
-    if not out.exists() and not parent.is_dir():
-        raise ArgError("OUT", f"parent folder {parent} does not exist")
-    if not os.access(out if out.exists() else parent, os.W_OK):
-        raise ArgError("OUT", f"{out if out.exists() else parent} is not writable")
+    existing = out.resolve()
+    while not existing.exists():  # OUT and missing parents are created
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ArgError("OUT", f"{existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK):
+        raise ArgError("OUT", f"{existing} is not writable")
     try:
         preset = catalog.load_preset(variant)
     except ValueError as exc:
