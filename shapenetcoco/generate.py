@@ -118,6 +118,7 @@ class Generator:
         self.local = threading.local()
         self.workers: list[WorkerProcess] = []
         self.summary = Summary()
+        self.done: set[str] | None = None  # keys already in the manifest, set by prepare_out
 
     # ------------------------------------------------------------------ setup
 
@@ -126,6 +127,7 @@ class Generator:
         self.out.mkdir(parents=True, exist_ok=True)
         check_or_write_dataset(self.out, self.config)
         manifest = self.out / "manifest.jsonl"
+        manifest.touch()
         mf.repair(manifest)
         mf.repair(self.out / "failures.jsonl")
         done = set()
@@ -144,6 +146,7 @@ class Generator:
             stale_source = self.out / "sources" / item.synset / item.model_id
             if stale_source.exists() and item.procedural is not None:
                 shutil.rmtree(stale_source)
+        self.done = done
         return done
 
     # ------------------------------------------------------------------ one instance
@@ -245,7 +248,7 @@ class Generator:
 
     def run(self, workers: int = 1) -> Summary:
         start = time.perf_counter()
-        done = self.prepare_out()
+        done = self.done if self.done is not None else self.prepare_out()
         (self.out / "failures.jsonl").unlink(missing_ok=True)  # failures of this run only; retried
         todo = [i for i in self.items if i.key not in done]
         self.summary.skipped = len(self.items) - len(todo)

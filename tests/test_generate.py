@@ -173,3 +173,40 @@ def test_shapenet_layouts(tmp_path, real_meshes):
     run_cli("generate", out, "--shapenet", root, "--categories", "cars", "--views", "1", *SMALL, check=0)
     assert {r["model_id"] for r in instances(out)} == {"aaa111", "bbb222"}
     assert json.loads((out / "dataset.json").read_text())["config"]["source"]["version"] == "mixed"
+
+
+def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
+    """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
+    from shapenetcoco import catalog, meshprep, plan
+    from shapenetcoco.render import WorkerProcess
+    from shapenetcoco.sources.items import MeshItem
+
+    config = catalog.load_preset("plain")
+    config.update(width=96, height=72, fx=617.1 * 0.15, fy=617.1 * 0.15, cx=47.5 * 0.99, cy=36.0,
+                  views=2, samples=4, seed=1)
+    item = MeshItem("chairs", "03001627", "chair", path=real_meshes / "children_chair" / "model.obj")
+    mesh = meshprep.prepare(item, tmp_path, None)
+    job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"))
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    worker = WorkerProcess(tmp_path / "worker.log")
+    try:
+        worker.run(tmp_path / "job.json", 300)
+    finally:
+        worker.close()
+    for view in range(2):
+        alpha = read_channels(tmp_path / "raw" / f"rgb_{view:04d}.exr")["A"]
+        mask = read_channels(tmp_path / "raw" / f"peel_{view:04d}.exr")["hits.X"] > 0.5
+        assert mask.sum() > 100
+        assert (alpha[ndimage.binary_erosion(mask, iterations=2)] > 0.99).all()
+        assert (alpha[~ndimage.binary_dilation(mask, iterations=2)] < 0.01).all()
+        assert ((alpha > 0.5) == mask).mean() > 0.98
+
+
+def test_timeout_is_a_failure_not_a_hang(tmp_path, real_meshes):
+    out = tmp_path / "out"
+    result = run_cli("generate", out, "--meshes", real_meshes / "children_chair", "--category", "chairs",
+                     "--views", "1", "--timeout", "0.05", *SMALL)
+    assert result.returncode == 1
+    reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["reason"]
+    assert "timed out" in reason and "--timeout" in reason
+    assert not instances(out) and not (out / ".partial").exists()
