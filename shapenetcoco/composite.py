@@ -79,7 +79,7 @@ def camera_pose(view: dict, width: int, height: int, nocs: dict, meta: dict) -> 
                       "position/rotation: Unity frames, see README",
         "nocs": {"centre": nocs["centre"], "diagonal": nocs["diagonal"]},
     })
-    pose.update({k: v for k, v in meta.items() if k != "background_warnings"})
+    pose.update(meta)  # sampled angles and distance, background spec and any skipped photos
     return pose
 
 

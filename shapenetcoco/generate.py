@@ -173,6 +173,10 @@ class Generator:
         t0 = time.perf_counter()
         mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
         job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), self.background)
+        for view_meta in meta:
+            for warning in view_meta.get("background_warnings", ()):
+                with self.lock:
+                    tqdm.write(f"warning: {item.key}: background skipped: {warning}", file=sys.stderr)
         job_path = partial / "job.json"
         job_path.write_text(json.dumps(job, indent=1))
         t1 = time.perf_counter()

@@ -210,3 +210,29 @@ def test_timeout_is_a_failure_not_a_hang(tmp_path, real_meshes):
     reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["reason"]
     assert "timed out" in reason and "--timeout" in reason
     assert not instances(out) and not (out / ".partial").exists()
+
+
+def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
+    """PLY, OFF, STL and GLB are converted and rendered; unreadable photos are skipped, recorded."""
+    import trimesh
+
+    planes = trimesh.load(str(real_meshes / "planes.obj"), force="mesh", process=False)
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    for ext in ("ply", "off", "stl", "glb"):
+        planes.export(str(folder / f"planes_{ext}.{ext}"))
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / "broken.jpg").write_bytes(b"not a jpeg at all")
+    Image.fromarray((np.random.default_rng(0).random((80, 100, 3)) * 255).astype(np.uint8)).save(photos / "ok.png")
+    out = tmp_path / "out"
+    result = run_cli("generate", out, "--meshes", folder, "--category", "chairs", "--views", "3",
+                     "--backgrounds", photos, *SMALL)
+    assert result.returncode == 0, result.stderr
+    records = instances(out)
+    assert {r["model_id"] for r in records} == {f"planes_{e}" for e in ("ply", "off", "stl", "glb")}
+    poses = [json.loads(p.read_text()) for p in out.rglob("*_CameraPose.json")]
+    assert all(p["background"]["path"] == "ok.png" for p in poses)
+    warned = [w for p in poses for w in p.get("background_warnings", [])]
+    # 12 draws from two photos: the broken one is drawn (and skipped) with certainty for this seed
+    assert warned and "broken.jpg" in warned[0] and "broken.jpg" in result.stderr
