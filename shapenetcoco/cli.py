@@ -279,5 +279,19 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
     return config, items, split_of, background
 
 
+def run() -> None:
+    """Console entry point: click's own usage errors also end in one line and exit 2."""
+    try:
+        code = main.main(standalone_mode=False)
+    except click.UsageError as exc:
+        name = exc.ctx.command_path if exc.ctx else "shapenetcoco"
+        click.echo(f"{name}: error: {exc.format_message()} (see --help)", err=True)
+        sys.exit(EXIT_USAGE)
+    except click.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
 if __name__ == "__main__":
-    main()
+    run()

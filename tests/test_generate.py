@@ -149,6 +149,8 @@ def test_broken_meshes_fail_alone(tmp_path, real_meshes):
     (["--distance", "0.1,0.2"], "--distance"),
     (["--backgrounds", "EMPTY"], "--backgrounds"),
     (["--shapenet", "EMPTY"], "--shapenet"),
+    (["--width", "abc"], "--width"),
+    (["--no-such-option"], "--no-such-option"),
 ])
 def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
     empty = tmp_path / "empty"
