@@ -144,7 +144,7 @@ def write_warmup(work: Path, mesh) -> Path:
     job = {"version": 1, "key": "warmup", "mesh": {"path": str(mesh.obj_path)},
            "nocs": {"centre": mesh.centre.tolist(), "diagonal": mesh.diagonal},
            "render": {"width": 8, "height": 8, "samples": 1, "denoise": "none", "layers": 1, "seed": 0,
-                      "max_bounces": 0},
+                      "max_bounces": 0, "clip_start": 1e-3, "clip_end": 1e3},
            "world": {}, "views": [{"index": 0, "K": [[8, 0, 3.5], [0, 8, 3.5], [0, 0, 1]],
                                    "world_to_camera": [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 5],
                                                        [0, 0, 0, 1]]}],

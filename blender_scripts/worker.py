@@ -179,9 +179,10 @@ def make_camera(scene, settings: dict):
     scene.collection.objects.link(cam)
     scene.camera = cam
     data.sensor_fit = "HORIZONTAL"
-    data.sensor_width = 36.0
-    data.clip_start = float(settings.get("clip_start", 1e-3))
-    data.clip_end = float(settings.get("clip_end", 1e4))
+    # sensor width = image width (mm) makes lens (mm) = fx (px): Blender clamps lens below 1 mm
+    data.sensor_width = float(settings["width"])
+    data.clip_start = float(settings["clip_start"])
+    data.clip_end = float(settings["clip_end"])
     return cam
 
 
@@ -490,7 +491,33 @@ def run_job(job: dict) -> dict:
     return timings
 
 
+def watch_parent() -> None:
+    """Exit at once when the parent dies (SIGKILL included): no orphan keeps writing."""
+    import threading
+
+    parent = os.getppid()
+
+    def poll():
+        while True:
+            time.sleep(0.2)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=poll, daemon=True).start()
+
+
+def limit_memory() -> None:
+    megabytes = int(os.environ.get("SHAPENETCOCO_MEMORY_MB", "0") or 0)
+    if megabytes > 0:
+        import resource
+
+        cap = megabytes * 1024 * 1024
+        resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+
+
 def main() -> int:
+    watch_parent()
+    limit_memory()
     protocol = os.fdopen(os.dup(1), "w", buffering=1)
     os.dup2(2, 1)  # Blender's C-level output goes to stderr, keeping the protocol clean
     for line in sys.stdin:

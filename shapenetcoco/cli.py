@@ -6,6 +6,7 @@ before any work starts; a run where an instance failed exits 1.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 from pathlib import Path
@@ -36,6 +37,8 @@ def parse_range(arg: str, text: str | None) -> list[float] | None:
         values = [float(x) for x in text.split(",")]
     except ValueError:
         raise ArgError(arg, f"expected 'LO,HI' or one number, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ArgError(arg, f"expected finite numbers, got {text!r}")
     if len(values) == 1:
         values = values * 2
     if len(values) != 2 or values[0] > values[1]:
@@ -87,7 +90,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
              coco_annotations, split_text, split_file, workers, seed, timeout, half, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
-    from .generate import DatasetMismatch, Generator
+    from .generate import DatasetBusy, DatasetMismatch, Generator
 
     try:
         config, items, split_of, background = resolve(
@@ -96,7 +99,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             coco_annotations, split_text, split_file, workers, seed, timeout, half)
         gen = Generator(out, config, items, split_of, background, progress=not no_progress)
         gen.prepare_out()
-    except (ArgError, ValueError, DatasetMismatch, OSError) as exc:
+    except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
     summary = gen.run(workers=workers)
     click.echo(summary.line(), err=True)
@@ -128,6 +131,8 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         raise ArgError("OUT", f"{existing} is a file, not a folder")
     if not os.access(existing, os.W_OK):
         raise ArgError("OUT", f"{existing} is not writable")
+    if variant not in catalog.preset_names():
+        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
     try:
         preset = catalog.load_preset(variant)
     except ValueError as exc:
@@ -144,9 +149,12 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         scale = width / base_w
         config.update(width=width, height=height, fx=preset["fx"] * scale, fy=preset["fy"] * scale,
                       cx=(preset["cx"] + 0.5) * scale - 0.5, cy=(preset["cy"] + 0.5) * (height / base_h) - 0.5)
+    for arg, value in (("--focal", focal), ("--cx", cx), ("--cy", cy), ("--timeout", timeout)):
+        if value is not None and not math.isfinite(value):
+            raise ArgError(arg, f"must be a finite number, got {value}")
     if focal is not None:
-        if not focal > 0:
-            raise ArgError("--focal", f"must be > 0, got {focal}")
+        if not focal >= 1:
+            raise ArgError("--focal", f"must be at least 1 pixel, got {focal}")
         config.update(fx=focal, fy=focal)
     if cx is not None:
         config["cx"] = cx
@@ -179,6 +187,8 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object)")
     if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
         raise ArgError("--elevation", "must lie within [-90, 90] degrees")
+    if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
+        raise ArgError("--azimuth", "must lie within [-360, 360] degrees")
     if workers < 1 or workers > 256:
         raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
     if not timeout > 0:
@@ -215,6 +225,7 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
             cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
         except ValueError as exc:
             raise ArgError("--categories", str(exc)) from None
+        cats = list({c.synset: c for c in cats}.values())  # "cars,car" is one category
         if not cats:
             raise ArgError("--categories", "no category given")
         if shapenet_dir is not None:
@@ -243,17 +254,21 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
 
     # backgrounds
     kind = backgrounds if backgrounds is not None else config["background"]
-    exclude = tuple(sorted({n for c in cats for n in c.coco_names})) if coco_annotations else ()
     if coco_annotations is not None and not Path(coco_annotations).is_file():
         raise ArgError("--coco-annotations", f"{coco_annotations} is not a file")
     if kind not in ("panoramas", "skimage", "white") and not Path(kind).is_dir():
         raise ArgError("--backgrounds", f"{kind} is not a folder (or panoramas, skimage, white)")
+    if coco_annotations is not None and kind in ("panoramas", "skimage", "white"):
+        raise ArgError("--coco-annotations", "needs --backgrounds with a COCO images folder")
+    background: object = None
     try:
-        background = bgmod.open_source(kind, coco_annotations=coco_annotations, exclude_names=exclude)
+        if coco_annotations is not None:  # each category avoids the photos that show it
+            background = {c.name: bgmod.open_source(kind, coco_annotations=coco_annotations,
+                                                    exclude_names=c.coco_names) for c in cats}
+        elif kind != "white":
+            background = bgmod.open_source(kind)
     except bgmod.BackgroundError as exc:
         raise ArgError("--backgrounds", str(exc)) from None
-    if kind == "white":
-        background = None
 
     # splits
     keys = [i.key for i in items]
@@ -274,9 +289,17 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
 
     config.update(seed=seed, timeout=timeout, workers=workers, half=bool(half),
                   categories=[c.name for c in cats], limit=limit, source=source_desc,
-                  background=background.describe() if background is not None else {"kind": "white"},
+                  background=describe_background(background),
                   split=split_desc, threads=max(1, (os.cpu_count() or 1) // workers))
     return config, items, split_of, background
+
+
+def describe_background(background) -> dict:
+    if background is None:
+        return {"kind": "white"}
+    if isinstance(background, dict):
+        return {"per_category": {name: b.describe() for name, b in sorted(background.items())}}
+    return background.describe()
 
 
 def run() -> None:

@@ -21,6 +21,10 @@ from .sources.backgrounds import linear_to_srgb
 WHITE = 255
 
 
+class EmptyView(ValueError):
+    """A view in which no pixel sees the object."""
+
+
 def to_uint8(x: np.ndarray) -> np.ndarray:
     """Floats in [0, 1] -> uint8 by rounding (values outside are clipped)."""
     return np.round(np.clip(x, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -95,6 +99,9 @@ def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
     width, height = job["render"]["width"], job["render"]["height"]
     maps = read_view(raw_dir, index, layers)
     mask = maps["mask"]
+    if not mask.any():
+        raise EmptyView(f"view {index}: the object is not in the image (empty mask); check the camera "
+                        "distance and intrinsics, or the mesh's scale")
     stem = out_dir / f"frame_{index:08d}_"
     paths = [Path(f"{stem}{name}") for name in
              ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",

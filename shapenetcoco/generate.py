@@ -14,6 +14,7 @@ Layout and guarantees (README "Data format", "Failure behaviour"):
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import platform
@@ -40,6 +41,10 @@ RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", 
 
 class DatasetMismatch(ValueError):
     """OUT holds a dataset made with another configuration."""
+
+
+class DatasetBusy(ValueError):
+    """Another run holds OUT's lock."""
 
 
 @dataclass
@@ -122,45 +127,72 @@ class Generator:
 
     # ------------------------------------------------------------------ setup
 
+    def lock_out(self) -> None:
+        """Hold OUT/.lock for the run; a second run on the same OUT is refused.
+
+        flock is released by the kernel when the holder dies, so a crashed run
+        never leaves a stale lock behind.
+        """
+        self.lock_file = open(self.out / ".lock", "a+")
+        try:
+            fcntl.flock(self.lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.lock_file.seek(0)
+            holder = self.lock_file.read().strip() or "another process"
+            self.lock_file.close()
+            raise DatasetBusy(f"{self.out} is being written by {holder}; wait for it to finish "
+                              "or use another OUT folder") from None
+        self.lock_file.seek(0)
+        self.lock_file.truncate()
+        self.lock_file.write(f"pid {os.getpid()} on {platform.node()}\n")
+        self.lock_file.flush()
+
     def prepare_out(self) -> set[str]:
-        """Create OUT, check dataset.json, repair the manifest, clear leftovers; return done keys."""
+        """Create and lock OUT, check dataset.json, rewrite the manifest with one line per
+        finished instance, clear everything unlisted; return the finished keys."""
         self.out.mkdir(parents=True, exist_ok=True)
+        self.lock_out()
         check_or_write_dataset(self.out, self.config)
         manifest = self.out / "manifest.jsonl"
         manifest.touch()
         mf.repair(manifest)
         mf.repair(self.out / "failures.jsonl")
-        done = set()
+        records: dict[str, dict] = {}
         for record in mf.read_lines(manifest):
             folder = self.out / record["split"] / record["synset"] / record["model_id"]
-            if folder.is_dir():
-                done.add(f"{record['synset']}/{record['model_id']}")
+            key = f"{record['synset']}/{record['model_id']}"
+            if folder.is_dir() and self.split_of.get(key, record["split"]) == record["split"]:
+                records[key] = record
+        lines = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records.values())
+        if lines.encode() != manifest.read_bytes():
+            mf.write_atomic(manifest, lines)
         shutil.rmtree(self.out / ".partial", ignore_errors=True)
-        for item in self.items:  # moved into place but killed before its manifest line
-            if item.key in done:
-                continue
-            for split in SPLITS:
-                stale = self.out / split / item.synset / item.model_id
-                if stale.exists():
-                    shutil.rmtree(stale)
-            stale_source = self.out / "sources" / item.synset / item.model_id
-            if stale_source.exists() and item.procedural is not None:
-                shutil.rmtree(stale_source)
-        self.done = done
-        return done
+        # folders moved into place by a run killed before their manifest line
+        listed = {(r["split"], k) for k, r in records.items()}
+        for split in SPLITS:
+            for folder in (self.out / split).glob("*/*"):
+                if (split, f"{folder.parent.name}/{folder.name}") not in listed:
+                    shutil.rmtree(folder)
+        for folder in (self.out / "sources").glob("*/*"):
+            if f"{folder.parent.name}/{folder.name}" not in records:
+                shutil.rmtree(folder)
+        for path in (self.out / "jobs").glob("*/*.json"):
+            if f"{path.parent.name}/{path.stem}" not in records:
+                path.unlink()
+        self.done = set(records)
+        return self.done
 
     # ------------------------------------------------------------------ one instance
 
     def worker(self) -> WorkerProcess:
         proc = getattr(self.local, "proc", None)
         if proc is None:
-            index = len(self.workers)
-            proc = WorkerProcess(self.out / ".logs" / f"worker{index}.log",
-                                 threads=int(self.config.get("threads", 0)),
-                                 memory_limit_mb=self.config.get("memory_limit_mb"))
-            self.local.proc = proc
             with self.lock:
+                proc = WorkerProcess(self.out / ".logs" / f"worker{len(self.workers)}.log",
+                                     threads=int(self.config.get("threads", 0)),
+                                     memory_limit_mb=self.config.get("memory_limit_mb"))
                 self.workers.append(proc)
+            self.local.proc = proc
         return proc
 
     def make(self, item: MeshItem) -> dict:
@@ -172,7 +204,8 @@ class Generator:
             d.mkdir(parents=True)
         t0 = time.perf_counter()
         mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
-        job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), self.background)
+        background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
+        job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), background)
         for view_meta in meta:
             for warning in view_meta.get("background_warnings", ()):
                 with self.lock:
@@ -199,18 +232,17 @@ class Generator:
         final = instance_dir(self.out, split, item)
         records = {}
         inst_files = sorted(inst.iterdir())
-        records.update({f"{split}/{item.key}/{p.name}": {"sha256": mf.sha256_file(p), "bytes": p.stat().st_size}
-                        for p in inst_files})
+        records.update({f"{split}/{item.key}/{p.name}": mf.sync_and_hash(p) for p in inst_files})
         if source.exists():
-            records.update({f"sources/{item.key}/{p.name}": {"sha256": mf.sha256_file(p),
-                                                             "bytes": p.stat().st_size}
+            records.update({f"sources/{item.key}/{p.name}": mf.sync_and_hash(p)
                             for p in sorted(source.iterdir())})
+            mf.sync_dir(source)
+        mf.sync_dir(inst)
         stored_job = dict(job, raw_dir=None)
         stored_job["mesh"] = dict(job["mesh"], path=self.portable(Path(job["mesh"]["path"]), partial, item))
         job_rel = f"jobs/{item.key}.json"
         (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
-        records[job_rel] = {"sha256": mf.sha256_file(partial / "job.stored.json"),
-                            "bytes": (partial / "job.stored.json").stat().st_size}
+        records[job_rel] = mf.sync_and_hash(partial / "job.stored.json")
         record = {"split": split, "category": item.category, "synset": item.synset,
                   "model_id": item.model_id, "views": len(job["views"]),
                   "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
@@ -225,20 +257,25 @@ class Generator:
             job_dest.parent.mkdir(parents=True, exist_ok=True)
             os.replace(partial / "job.stored.json", job_dest)
             final.parent.mkdir(parents=True, exist_ok=True)
+            if final.exists():
+                shutil.rmtree(final)
             os.replace(inst, final)
+            mf.sync_dir(final.parent)
             mf.append_line(self.out / "manifest.jsonl", record)
         shutil.rmtree(partial, ignore_errors=True)
 
     def portable(self, path: Path, partial: Path, item: MeshItem) -> str:
-        """The mesh path as stored: relative to OUT for meshes the dataset carries."""
+        """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
+        input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
         try:
             rel = path.relative_to(partial / "source")
             return f"sources/{item.key}/{rel}"
         except ValueError:
-            return str(path)
+            return str(Path(item.path).resolve())
 
     def fail(self, item: MeshItem, exc: BaseException) -> None:
-        reason = f"{type(exc).__name__}: {exc}" if not isinstance(exc, (meshprep.MeshError, RenderError)) else str(exc)
+        known = (meshprep.MeshError, RenderError, composite.EmptyView)
+        reason = str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
                   "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
                   "reason": reason}
@@ -279,6 +316,8 @@ class Generator:
                 bar.update(1)
 
         (self.out / ".logs").mkdir(exist_ok=True)
+        if len({i.key for i in todo}) != len(todo):
+            raise ValueError("an instance is listed twice")
         try:
             if workers <= 1:
                 for item in todo:

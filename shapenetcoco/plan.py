@@ -9,7 +9,8 @@ A job (the JSON contract read by ``blender_scripts/worker.py``)::
       "mesh": {"path": "/abs/model.obj"},
       "nocs": {"centre": [x, y, z], "diagonal": d},
       "render": {"width": W, "height": H, "samples": 16, "denoise": "fast"|"accurate"|"none",
-                 "max_bounces": 3, "layers": K, "seed": S, "rgb": true},
+                 "max_bounces": 3, "layers": K, "seed": S, "rgb": true,
+                 "clip_start": near, "clip_end": far},
       "world": {"color": [r, g, b], "strength": s},
       "views": [{"index": i, "K": 3x3, "world_to_camera": 4x4 (OpenCV),
                  "lights": [{"matrix_world": 4x4, "energy": W, "size": m, "color": [r, g, b]}]}],
@@ -62,10 +63,12 @@ def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
     light_rng = stream(seed, item.key, "lights")
     bg_rng = stream(seed, item.key, "backgrounds")
     views, meta, images = [], [], []
+    distances = []
     for index in range(int(config["views"])):
         cam = cameras.sample_view(cam_rng, intr, config, mesh.diagonal, mesh.centre)
         lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"],
                                          mesh.diagonal, config)
+        distances.append(cam["distance"])
         views.append({"index": index, "K": intr.K.tolist(),
                       "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights})
         view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
@@ -85,7 +88,10 @@ def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
         "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
         "render": {"width": intr.width, "height": intr.height, "samples": int(config["samples"]),
                    "denoise": config["denoise"], "max_bounces": int(config["max_bounces"]),
-                   "layers": int(config["layers"]), "seed": render_seed, "rgb": True},
+                   "layers": int(config["layers"]), "seed": render_seed, "rgb": True,
+                   # every surface point lies within half a diagonal of the box centre
+                   "clip_start": max(min(distances) - 0.6 * mesh.diagonal, 1e-4 * mesh.diagonal),
+                   "clip_end": max(distances) + 0.6 * mesh.diagonal},
         "world": dict(config["world"]),
         "views": views,
         "raw_dir": str(raw_dir),

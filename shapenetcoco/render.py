@@ -41,15 +41,12 @@ class WorkerProcess:
         if self.threads:
             env["SHAPENETCOCO_THREADS"] = str(self.threads)
 
-        def limit():  # in the child: own process group (killable as a whole), optional memory cap
-            os.setsid()
-            if self.memory_limit_mb:
-                import resource
-                cap = self.memory_limit_mb * 1024 * 1024
-                resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
-
+        if self.memory_limit_mb:
+            env["SHAPENETCOCO_MEMORY_MB"] = str(self.memory_limit_mb)
+        # own session: a timeout kills the worker's whole group; the worker exits by itself
+        # when this process dies (it watches its parent)
         self.proc = subprocess.Popen([sys.executable, str(WORKER_SCRIPT)], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, stderr=log, env=env, preexec_fn=limit)
+                                     stdout=subprocess.PIPE, stderr=log, env=env, start_new_session=True)
         log.close()
         self._buffer = b""
 
@@ -67,7 +64,13 @@ class WorkerProcess:
             self.kill()
             raise RenderError(f"Blender worker died before taking the job (log: {self.log_path})")
         line = self._read_line(timeout)
-        answer = json.loads(line)
+        try:
+            answer = json.loads(line)
+        except json.JSONDecodeError:
+            answer = None
+        if not isinstance(answer, dict) or answer.get("job") != str(job_path):
+            self.kill()  # out of step: later answers could belong to other jobs
+            raise RenderError(f"Blender worker answered out of protocol ({line[:200]!r}); worker restarted")
         if not answer.get("ok"):
             raise RenderError(answer.get("error", "unknown error in the Blender worker"))
         return answer.get("timings", {})

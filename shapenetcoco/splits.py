@@ -23,7 +23,7 @@ def parse_fractions(text: str) -> tuple[float, float, float]:
         values = tuple(float(x) for x in text.split(","))
     except ValueError:
         raise SplitError(f"--split {text!r}: expected three numbers like 0.8,0.1,0.1") from None
-    if len(values) != 3 or any(v < 0 for v in values) or abs(sum(values) - 1.0) > 1e-6:
+    if len(values) != 3 or not all(0 <= v <= 1 for v in values) or not abs(sum(values) - 1.0) <= 1e-6:
         raise SplitError(f"--split {text!r}: expected three non-negative fractions summing to 1")
     return values  # type: ignore[return-value]
 

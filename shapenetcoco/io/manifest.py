@@ -24,20 +24,34 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def file_records(root: Path, files: list[Path]) -> dict[str, dict]:
-    """relative path -> {"sha256", "bytes"} for files under ``root``."""
-    return {str(p.relative_to(root)): {"sha256": sha256_file(p), "bytes": p.stat().st_size}
-            for p in sorted(files)}
+def sync_and_hash(path: Path) -> dict:
+    """{"sha256", "bytes"} of a file, after forcing it to disk (it is listed as durable next)."""
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+    return {"sha256": sha256_file(path), "bytes": Path(path).stat().st_size}
+
+
+def sync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def append_line(path: Path, record: dict) -> None:
     line = (json.dumps(record, sort_keys=True) + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        written = os.write(fd, line)
-        if written != len(line):
-            raise OSError(f"short write to {path} ({written} of {len(line)} bytes)")
-        os.fsync(fd)
+        start = os.lseek(fd, 0, os.SEEK_END)
+        try:
+            written = os.write(fd, line)
+            if written != len(line):
+                raise OSError(f"short write to {path} ({written} of {len(line)} bytes)")
+            os.fsync(fd)
+        except OSError:
+            os.ftruncate(fd, start)  # no torn line in the middle of the file
+            raise
     finally:
         os.close(fd)
 
@@ -75,7 +89,7 @@ def repair(path: Path) -> None:
 def write_atomic(path: Path, text: str) -> None:
     """Replace ``path`` with ``text`` through a temporary file and rename."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "w") as f:
         f.write(text)
         f.flush()

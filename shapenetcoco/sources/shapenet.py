@@ -8,10 +8,11 @@ The layout is detected per model, so a mixed or partial copy works too.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 from ..catalog import Category
-from .items import MeshItem
+from .items import MeshItem, safe_id
 
 LAYOUTS = {"v2": ("models", "model_normalized.obj"), "v1": ("model.obj",)}
 
@@ -57,6 +58,9 @@ def list_models(root: Path, category: Category, limit: int | None = None) -> lis
             continue
         found = model_file(Path(entry.path))
         if found is None:
+            continue
+        if safe_id(entry.name) != entry.name:  # spaces, newlines...: not a ShapeNet id
+            warnings.warn(f"skipping model folder {entry.path!r}: not a plain model id")
             continue
         items.append(MeshItem(category.name, category.synset, entry.name, path=found[1]))
         if limit is not None and len(items) >= limit:
