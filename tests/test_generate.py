@@ -91,6 +91,13 @@ def test_same_seed_same_dataset(procedural_dataset, tmp_path):
     assert not set(checksums(other)) & set(checksums(procedural_dataset))
 
 
+def _parent(pid: str) -> int:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
 def test_resume_after_kill_matches_uninterrupted(tmp_path):
     args = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "11", *SMALL]
     full = tmp_path / "full"
@@ -105,8 +112,14 @@ def test_resume_after_kill_matches_uninterrupted(tmp_path):
         if manifest.exists() and manifest.read_text().count("\n") >= 1:
             break
         time.sleep(0.05)
+    workers = [pid for pid in os.listdir("/proc") if pid.isdigit() and _parent(pid) == proc.pid]
+    assert workers, "a Blender worker should be running"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+    deadline = time.time() + 10  # workers notice their parent is gone and exit
+    while time.time() < deadline and any(Path(f"/proc/{pid}").exists() for pid in workers):
+        time.sleep(0.1)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in workers), "orphaned Blender worker"
     done_before = len(instances(killed))
     assert 1 <= done_before < 4, "the kill should land mid-run"
     for record in instances(killed):  # nothing listed is partial
@@ -238,3 +251,31 @@ def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     warned = [w for p in poses for w in p.get("background_warnings", [])]
     # 12 draws from two photos: the broken one is drawn (and skipped) with certainty for this seed
     assert warned and "broken.jpg" in warned[0] and "broken.jpg" in result.stderr
+
+
+def test_large_units_and_second_run_refused(tmp_path):
+    """A model in millimetres (diagonal ~5000) renders (clip range follows the model); a second
+    run on the same OUT is refused while the first holds the lock, and a finished run's lock is free."""
+    import trimesh
+
+    folder = tmp_path / "mm"
+    folder.mkdir()
+    trimesh.creation.box(extents=(4000, 1500, 2500)).export(str(folder / "big_box.obj"))
+    out = tmp_path / "out"
+    run_cli("generate", out, "--meshes", folder, "--category", "cars", "--views", "2", *SMALL, check=0)
+    record = instances(out)[0]
+    layers = read_channels(out / record["split"] / record["synset"] / "big_box" / "frame_00000000_Layers.exr")
+    assert layers["mask_00.Y"].mean() > 0.01 and layers["depth_00.Z"].max() > 2000
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'a+'); fcntl.flock(f, fcntl.LOCK_EX);"
+        "f.write('pid 4242 on testhost'); f.flush(); print('locked', flush=True); time.sleep(60)"),
+        str(out / ".lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        busy = run_cli("generate", out, "--meshes", folder, "--category", "cars", "--views", "2", *SMALL)
+        assert busy.returncode == 2 and "being written by" in busy.stderr and "4242" in busy.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+    again = run_cli("generate", out, "--meshes", folder, "--category", "cars", "--views", "2", *SMALL, check=0)
+    assert "skipped 1" in again.stderr
