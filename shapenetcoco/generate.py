@@ -245,7 +245,7 @@ class Generator:
         records[job_rel] = mf.sync_and_hash(partial / "job.stored.json")
         record = {"split": split, "category": item.category, "synset": item.synset,
                   "model_id": item.model_id, "views": len(job["views"]),
-                  "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
+                  "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
                   "nocs": job["nocs"], "faces": mesh.faces, "files": records}
         with self.lock:
             if source.exists():
@@ -277,7 +277,7 @@ class Generator:
         known = (meshprep.MeshError, RenderError, composite.EmptyView)
         reason = str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
-                  "source": str(item.path) if item.path else {"procedural": list(item.procedural)},
+                  "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
                   "reason": reason}
         with self.lock:
             mf.append_line(self.out / "failures.jsonl", record)
