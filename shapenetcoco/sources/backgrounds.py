@@ -38,6 +38,8 @@ Conventions
 
 from __future__ import annotations
 
+import abc
+
 import glob
 import importlib.util
 import json
@@ -249,7 +251,7 @@ def _margin(crop_w: float, crop_h: float, width: int, height: int) -> int:
 # ----------------------------------------------------------------------------
 
 
-class BackgroundSource:
+class BackgroundSource(abc.ABC):
     """Common interface of all background sources.
 
     Attributes
@@ -264,15 +266,17 @@ class BackgroundSource:
     kind: str = ""
     root: Path | None = None
 
+    @abc.abstractmethod
     def describe(self) -> dict:
         """JSON-able description for ``dataset.json``: at least ``kind``,
         ``root`` (absolute path string or ``None``) and ``n_images``.
         :func:`open_source` accepts it back to reopen the source for loading."""
-        raise NotImplementedError
+        ...
 
     def __len__(self) -> int:
         return int(self.describe()["n_images"])
 
+    @abc.abstractmethod
     def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None) -> dict:
         """Draw a background spec (a JSON-able dict).
 
@@ -286,15 +290,16 @@ class BackgroundSource:
         then uses verbatim.  Without the size, :meth:`load` resolves the same
         parameters for the size it is given.
         """
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
         """Image for ``spec``: ``(height, width, 3)`` float32 linear RGB in [0, 1].
 
         Raises :class:`BackgroundError` (naming the file) when the image
         cannot be used.
         """
-        raise NotImplementedError
+        ...
 
     def choose_loaded(
         self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20
