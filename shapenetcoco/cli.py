@@ -294,6 +294,28 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
     return config, items, split_of, background
 
 
+@main.command()
+@click.argument("a", type=click.Path(path_type=Path))
+@click.argument("b", type=click.Path(path_type=Path))
+@click.option("--max-points", type=int, default=None,
+              help="Prune each set to at most N random points first (the paper's evaluation: 8000).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the pruning.")
+def chamfer(a, b, max_points, seed):
+    """2-way Chamfer distance between point sets A and B (.ply, .npy, a view's Layers.exr or
+    NOXRayTL PNG, or an instance folder: the union of both layers over its views)."""
+    from . import chamfer as ch
+
+    if max_points is not None and max_points < 1:
+        fail_usage("chamfer", ArgError("--max-points", f"must be >= 1, got {max_points}"))
+    try:
+        pa, pb = ch.points_from(a), ch.points_from(b)
+    except ch.PointsError as exc:
+        fail_usage("chamfer", exc)
+    pa, pb = ch.prune(pa, max_points, seed), ch.prune(pb, max_points, seed + 1)
+    d = ch.chamfer(pa, pb)
+    click.echo(f"chamfer {d:.8g}  x100 {100 * d:.6g}  ({len(pa)} vs {len(pb)} points)")
+
+
 def describe_background(background) -> dict:
     if background is None:
         return {"kind": "white"}
