@@ -26,7 +26,7 @@ def chamfer(a: np.ndarray, b: np.ndarray, workers: int = -1) -> float:
     return float(np.mean(da ** 2) + np.mean(db ** 2))
 
 
-def chamfer_dense(a: np.ndarray, b: np.ndarray, chunk: int = 2048) -> float:
+def chamfer_dense(a: np.ndarray, b: np.ndarray, chunk: int = 256) -> float:
     """The same by dense numpy distances in chunks (the reference for tests and benchmarks)."""
     a, b = _check(a), _check(b)
 
