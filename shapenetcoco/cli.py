@@ -324,6 +324,27 @@ def describe_background(background) -> dict:
     return background.describe()
 
 
+# Commands that live in their own modules; each module exposes ``command`` (a click
+# command or group) and keeps heavy imports (torch, ...) inside the command bodies.
+PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.model.cli")
+
+
+def _register_plugins() -> None:
+    import importlib
+
+    for module in PLUGIN_COMMANDS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name and module.startswith(exc.name):
+                continue  # not written yet
+            raise
+        main.add_command(mod.command)
+
+
+_register_plugins()
+
+
 def run() -> None:
     """Console entry point: click's own usage errors also end in one line and exit 2."""
     try:
