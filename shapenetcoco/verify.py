@@ -249,7 +249,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
         return None
     missing = [c for c in EXR_CHANNELS if c not in ch]
     if missing:
-        problem(rel / paths["Layers.exr"].name, "content", f"missing channels {', '.join(missing)}")
+        problem(rel / paths["Layers.exr"].name, "content", f"missing channels {', '.join(missing)} (truncated, or not a shapenetcoco EXR)")
         return None
     pngs = {}
     for name in ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png"):
@@ -286,7 +286,10 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
 
     def bad(message, path=exr_name, check="content"):
         nonlocal content_ok
-        content_ok = False
+        content_ok = False  # the maps themselves are inconsistent: no geometry on them
+        problem(path, check, message)
+
+    def note(message, path, check="content"):
         problem(path, check, message)
 
     if not np.isin(ch["mask_00.Y"], (0.0, 1.0)).all():
@@ -315,18 +318,18 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
             diff = np.abs(pngs[png].astype(int) - nocs_png(nocs, mask).astype(int))
             if diff.max() > tol.png_levels:
                 frac = (diff.max(-1) > tol.png_levels).mean()
-                bad(f"differs from the EXR's {png[9:11]} layer quantised ({100 * frac:.1f} % of pixels, "
-                    f"up to {diff.max()} levels)", rel / f"{stem}{png}")
+                note(f"differs from {paths['Layers.exr'].name}'s nocs_{png[9:11]} quantised "
+                    f"({100 * frac:.1f} % of pixels, up to {diff.max()} levels)", rel / f"{stem}{png}")
     if "Color_01.png" in pngs:
         peel = to_uint8(linear_to_srgb(np.clip(np.stack([ch[f"peel_01.{c}"] for c in "RGB"], -1), 0, 1)))
         peel[~mask] = 255
         if np.abs(pngs["Color_01.png"].astype(int) - peel).max() > tol.png_levels:
-            bad("differs from the EXR's peel_01 quantised", rel / f"{stem}Color_01.png")
-    check_color(pngs.get("Color_00.png"), mask, pose, out, record, rel / f"{stem}Color_00.png", bad)
+            note(f"differs from {paths['Layers.exr'].name}'s peel_01 quantised", rel / f"{stem}Color_01.png")
+    check_color(pngs.get("Color_00.png"), mask, pose, out, record, rel / f"{stem}Color_00.png", note)
     # camera
     cam_name = rel / paths["CameraPose.json"].name
     if intr and not np.allclose(K, intr.get("K", K), rtol=0, atol=1e-9):
-        bad(f"K {K.tolist()} differs from dataset.json's intrinsics {intr.get('K')}", cam_name, "camera")
+        note(f"K {K.tolist()} differs from dataset.json's intrinsics {intr.get('K')}", cam_name, "camera")
     R = w2c[:3, :3]
     if (not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6
             or not np.allclose(w2c[3], [0, 0, 0, 1])):
@@ -335,7 +338,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
         bad("camera_to_world is not the inverse of world_to_camera", cam_name, "camera")
     try:
         if not np.allclose(cameras.from_unity(pose), w2c, atol=1e-6):
-            bad("position/rotation disagree with world_to_camera", cam_name, "camera")
+            note("position/rotation disagree with world_to_camera", cam_name, "camera")
     except (KeyError, TypeError, ValueError):
         bad("position/rotation missing or malformed", cam_name, "camera")
     if record.get("nocs") and (not np.allclose(centre, record["nocs"]["centre"], atol=1e-9)
@@ -344,7 +347,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
     if not content_ok:
         return None
     return {"index": index, "K": K, "w2c": w2c, "centre": centre, "diag": diag, "mask": mask,
-            "nocs": (nocs0, nocs1), "depth": (d0, d1), "exr": exr_name}
+            "nocs": (nocs0, nocs1), "depth": (d0, d1), "exr": exr_name, "pose": cam_name.name}
 
 
 def check_color(color, mask, pose, out, record, name, bad) -> None:
@@ -372,8 +375,9 @@ def check_color(color, mask, pose, out, record, name, bad) -> None:
             return  # the photo source is not at hand: nothing to compare with
     diff = np.abs(color.astype(int) - expect.astype(int)).max(-1)[far]
     if (diff > 2).mean() > 0.001:
-        bad(f"Color_00 differs from the background away from the object on {100 * (diff > 2).mean():.1f} % "
-            "of those pixels (mask_00 disagrees with the object in Color_00, or the image was altered)", name)
+        bad(f"differs from the recorded background away from the object on {100 * (diff > 2).mean():.1f} % "
+            "of those pixels (mask_00 disagrees with the object in Color_00, the image was altered, or "
+            "the CameraPose.json with the background record belongs to another view)", name)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -397,10 +401,10 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
             worst_rep, worst_depth = max(worst_rep, p99), max(worst_depth, dp99)
             if p99 > tol.reprojection_px_p99 or mx > tol.reprojection_px_max:
                 problem(v["exr"], "geometry", f"layer 0{layer} NOCS points do not project onto their pixels "
-                        f"(p99 {p99:.3g} px, max {mx:.3g} px)")
+                        f"with the camera of {v['pose']} (p99 {p99:.3g} px, max {mx:.3g} px)")
             if dp99 > tol.depth_rel_p99:
-                problem(v["exr"], "geometry", f"layer 0{layer} depth disagrees with the NOCS points "
-                        f"(p99 {dp99:.3g} diagonals)")
+                problem(v["exr"], "geometry", f"layer 0{layer} depth disagrees with the NOCS points seen by "
+                        f"the camera of {v['pose']} (p99 {dp99:.3g} diagonals)")
         points = geometry.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
         if len(points) >= 12:
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
