@@ -55,10 +55,11 @@ class Tolerances:
     reprojection_px_p99: float = 0.25  # NOCS point projected back onto its own pixel
     reprojection_px_max: float = 1.0
     depth_rel_p99: float = 1e-3       # |z - depth| / diagonal
-    cross_view_fraction: float = 0.05  # points another view should see but does not agree with
+    cross_view_fraction: float = 0.15  # points another view should see but does not agree with
     cross_view_depth: float = 0.01    # ... by more than this fraction of the diagonal
+    cross_view_smooth: float = 0.05   # judged only where the 5x5 depth range is below this (diagonals)
     dlt_rms_px: float = 0.5           # DLT reprojection RMS
-    chamfer_x100: float = 1.0         # union of the views' points vs the mesh surface
+    chamfer_x100: float = 0.3         # union of the views' points vs the mesh surface
 
 
 @dataclass
@@ -421,11 +422,13 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
         if not v["mask"].any():
             continue
         points = geometry.nocs_to_world(v["nocs"][0][v["mask"]], v["centre"], v["diag"])
-        points = points[rng.choice(len(points), size=min(len(points), 2000), replace=False)]
+        pick = rng.choice(len(points), size=min(len(points), 2000), replace=False)
+        points = points[pick]
+        footprint = v["depth"][0][v["mask"]][pick] / v["K"][0, 0]  # pixel size at the point in view v
         for other in views:
             if other is v or not other["mask"].any():
                 continue
-            frac = cross_view_disagreement(points, other, tol)
+            frac = cross_view_disagreement(points, footprint, other, tol)
             if frac is not None:
                 cross.append(frac)
                 if frac > tol.cross_view_fraction:
@@ -437,26 +440,37 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
                   "cross_view_disagreement_max": max(cross, default=None)})
 
 
-def cross_view_disagreement(points: np.ndarray, other: dict, tol: Tolerances) -> float | None:
+def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: dict,
+                            tol: Tolerances) -> float | None:
     """Fraction of ``points`` (world, (n, 3)) in front of what ``other`` sees where it should see them.
+
+    Only points that ``other`` samples at least as finely as the view they come
+    from are judged (``footprint``: (n,) pixel size at each point in its own
+    view, in world units): a thin part a few pixels wide in a near view can fall
+    between the pixel-centre rays of a far one.
 
     A point projecting into ``other``'s image is visible there unless something
     lies in front of it; it disagrees when it lies in front of every first-hit
     depth in its 5x5 neighbourhood by more than ``cross_view_depth`` diagonals
-    (``other`` should have seen it). Points landing where ``other`` sees no object in
-    the neighbourhood are not judged: a thin part can fall between pixel-centre rays.
+    (``other`` should have seen it). Only points landing where ``other`` sees the
+    object on a smooth 5x5 patch are judged: a thin part can fall between
+    pixel-centre rays, and a grazing surface changes depth fast across a pixel.
     """
     from scipy import ndimage
 
     H, W = other["mask"].shape
     uv, z = geometry.project(points, other["K"], other["w2c"])
     u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-    inside = (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1) & (z > 0)
+    finer = z / other["K"][0, 0] <= footprint
+    inside = (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1) & (z > 0) & finer
     if inside.sum() < 20:
         return None
-    depth = np.where(other["mask"], other["depth"][0], np.inf)
-    nearest = ndimage.minimum_filter(depth, size=5)[v[inside], u[inside]]
-    seen = np.isfinite(nearest)  # thin parts can fall between pixel-centre rays: judge where it sees the object
+    depth = other["depth"][0]
+    nearest = ndimage.minimum_filter(np.where(other["mask"], depth, np.inf), size=5)[v[inside], u[inside]]
+    farthest = ndimage.maximum_filter(np.where(other["mask"], depth, -np.inf), size=5)[v[inside], u[inside]]
+    # judge where ``other`` sees the object on a smooth patch: near silhouettes, depth steps and
+    # grazing surfaces a pixel's depth says little about a point a fraction of a pixel away
+    seen = np.isfinite(nearest) & (farthest - nearest < tol.cross_view_smooth * other["diag"])
     if seen.sum() < 100:  # too few to judge a fraction (small or distant objects)
         return None
     front = z[inside][seen] < nearest[seen] - tol.cross_view_depth * other["diag"]

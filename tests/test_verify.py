@@ -161,7 +161,7 @@ def test_clean_dataset_passes(clean, tmp_path):
         assert stats["ok"]
         assert stats["reprojection_px_p99"] < 0.05
         assert stats["dlt_rms_px_max"] < 0.05 and stats["dlt_centre_error_diagonals_max"] < 1e-3
-        assert stats["chamfer_x100"] is not None and stats["chamfer_x100"] < 0.5
+        assert stats["chamfer_x100"] is not None and stats["chamfer_x100"] < 0.3
 
 
 @pytest.mark.parametrize("corrupt", CORRUPTIONS, ids=lambda f: f.__name__)
@@ -203,3 +203,11 @@ def test_in_progress_is_reported(clean, tmp_path):
         f.flush()
         result = run_cli("verify", out, "--quick", "--no-progress")
     assert result.returncode == 1 and "generation in progress" in result.stderr
+
+
+def test_real_meshes_verify(real_dataset):
+    """External textured meshes (quads, n-gons): the recorded source path is sampled for the Chamfer check."""
+    report = verify(real_dataset, progress=False)
+    assert report.ok, [f"{p.path}: {p.message}" for p in report.all_problems()]
+    chamfers = {r.key: r.stats["chamfer_x100"] for r in report.instances}
+    assert all(c is not None and c < 0.3 for c in chamfers.values()), chamfers
