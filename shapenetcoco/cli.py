@@ -18,6 +18,7 @@ from .sources import meshfolder, shapenet
 from .sources.items import MeshItem
 
 EXIT_USAGE = 2
+EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
 
 
 class ArgError(Exception):
@@ -85,10 +86,12 @@ def main() -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
+@click.option("--memory-limit", type=int, help="Address-space cap per Blender worker, in MB (a mesh over it fails).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-             coco_annotations, split_text, split_file, workers, seed, timeout, half, no_progress):
+             coco_annotations, split_text, split_file, workers, seed, timeout, half, memory_limit,
+             no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .generate import DatasetBusy, DatasetMismatch, Generator
 
@@ -97,12 +100,18 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
             coco_annotations, split_text, split_file, workers, seed, timeout, half)
+        if memory_limit is not None:
+            if memory_limit < 256:
+                raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
+            config["memory_limit_mb"] = memory_limit
         gen = Generator(out, config, items, split_of, background, progress=not no_progress)
         gen.prepare_out()
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
     summary = gen.run(workers=workers)
     click.echo(summary.line(), err=True)
+    if summary.stopped:
+        click.echo(f"stopped: {summary.stopped}", err=True)
     if summary.views:
         phases = ", ".join(f"{k} {v / summary.views:.3f}" for k, v in sorted(summary.phases.items())
                            if k in ("rgb", "peel", "peel_last", "write", "prepare", "setup"))
@@ -112,7 +121,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
     if summary.failed:
         click.echo(f"{summary.failed} instance(s) failed: see {out / 'failures.jsonl'}; "
                    "fix or remove them and run the same command again to retry", err=True)
-    sys.exit(1 if summary.failed else 0)
+    sys.exit(EXIT_STOPPED if summary.stopped else 1 if summary.failed else 0)
 
 
 def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
@@ -124,13 +133,18 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ArgError("OUT", f"{out} exists and is not a folder")
-    existing = out.resolve()
-    while not existing.exists():  # OUT and missing parents are created
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ArgError("OUT", f"{existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK):
-        raise ArgError("OUT", f"{existing} is not writable")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise ArgError("OUT", f"parent folder {parent} does not exist (create it first)")
+    target = out if out.exists() else parent
+    if not os.access(target, os.W_OK):
+        raise ArgError("OUT", f"{target} is not writable (read-only file system or permissions)")
+    for name in ("train", "val", "test", "splits", "sources", "jobs", ".partial", ".logs"):
+        if (out / name).exists() and not (out / name).is_dir():
+            raise ArgError("OUT", f"{out / name} is a file where generate keeps a folder; move it away")
+    for name in ("dataset.json", "manifest.jsonl", "failures.jsonl", ".lock"):
+        if (out / name).is_dir():
+            raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
     if variant not in catalog.preset_names():
         raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
     try:

@@ -14,6 +14,7 @@ Layout and guarantees (README "Data format", "Failure behaviour"):
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
@@ -47,6 +48,29 @@ class DatasetBusy(ValueError):
     """Another run holds OUT's lock."""
 
 
+class DiskFull(OSError):
+    """OUT's file system is full: the run stops, the same command resumes it."""
+
+
+DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
+MIN_FREE_BYTES = 16 * 1024 * 1024
+
+
+def disk_full(out: Path, exc: BaseException) -> bool:
+    """Whether ``exc`` (or what it came from) means OUT ran out of space."""
+    seen = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno in DISK_FULL_ERRNOS:
+            return True
+        seen = seen.__cause__ or seen.__context__
+    if isinstance(exc, (RenderError, OSError)):  # Blender reports a failed write in its own words
+        try:
+            return shutil.disk_usage(out).free < MIN_FREE_BYTES
+        except OSError:
+            return False
+    return False
+
+
 @dataclass
 class Summary:
     made: int = 0
@@ -56,6 +80,7 @@ class Summary:
     seconds: float = 0.0
     failures: list = field(default_factory=list)
     phases: dict = field(default_factory=dict)
+    stopped: str | None = None  # why the run stopped before the end (disk full)
 
     def line(self) -> str:
         rate = self.views / self.seconds if self.seconds > 0 else 0.0
@@ -206,6 +231,9 @@ class Generator:
         mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
         background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
         job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), background)
+        for warning in mesh.warnings:
+            with self.lock:
+                tqdm.write(f"warning: {item.key}: {warning}", file=sys.stderr)
         for view_meta in meta:
             for warning in view_meta.get("background_warnings", ()):
                 with self.lock:
@@ -247,6 +275,8 @@ class Generator:
                   "model_id": item.model_id, "views": len(job["views"]),
                   "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
                   "nocs": job["nocs"], "faces": mesh.faces, "files": records}
+        if mesh.warnings:
+            record["warnings"] = list(mesh.warnings)
         with self.lock:
             if source.exists():
                 dest = self.out / "sources" / item.synset / item.model_id
@@ -274,16 +304,30 @@ class Generator:
             return str(Path(item.path).resolve())
 
     def fail(self, item: MeshItem, exc: BaseException) -> None:
+        shutil.rmtree(self.out / ".partial" / f"{item.synset}_{item.model_id}", ignore_errors=True)
+        if disk_full(self.out, exc):
+            free = shutil.disk_usage(self.out).free / 2**20
+            with self.lock:
+                self.summary.stopped = (f"the disk holding {self.out} is full ({free:.0f} MB free) while "
+                                        f"writing {item.key}; nothing half-written is listed. Free some "
+                                        "space and run the same command again to finish the job")
+            return
         known = (meshprep.MeshError, RenderError, composite.EmptyView)
         reason = str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
                   "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
                   "reason": reason}
         with self.lock:
-            mf.append_line(self.out / "failures.jsonl", record)
             self.summary.failed += 1
             self.summary.failures.append(record)
-        shutil.rmtree(self.out / ".partial" / f"{item.synset}_{item.model_id}", ignore_errors=True)
+            try:
+                mf.append_line(self.out / "failures.jsonl", record)
+            except OSError as write_error:
+                if disk_full(self.out, write_error):
+                    self.summary.stopped = (f"the disk holding {self.out} is full; free some space and run "
+                                            "the same command again")
+                else:
+                    raise
 
     # ------------------------------------------------------------------ run
 
@@ -298,6 +342,8 @@ class Generator:
                    desc="generate", file=sys.stderr)
 
         def task(item: MeshItem) -> None:
+            if self.summary.stopped:
+                return  # disk full: start nothing new
             try:
                 timings = self.make(item)
             except Exception as exc:  # every failure is recorded; the run goes on
@@ -308,7 +354,10 @@ class Generator:
                     self.summary.views += views
                     for k, v in timings.items():
                         self.summary.phases[k] = self.summary.phases.get(k, 0.0) + v
-                    mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **timings})
+                    try:
+                        mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **timings})
+                    except OSError:
+                        pass  # a log line is not worth failing a finished instance for
             with self.lock:
                 elapsed = time.perf_counter() - start
                 bar.set_postfix(views_s=f"{self.summary.views / max(elapsed, 1e-9):.2f}",
@@ -329,8 +378,14 @@ class Generator:
             bar.close()
             for proc in self.workers:
                 proc.close()
-        self.write_splits_and_counts()
         shutil.rmtree(self.out / ".partial", ignore_errors=True)
+        try:
+            self.write_splits_and_counts()
+        except OSError as exc:
+            if not disk_full(self.out, exc):
+                raise
+            self.summary.stopped = self.summary.stopped or (
+                f"the disk holding {self.out} is full; free some space and run the same command again")
         self.summary.seconds = time.perf_counter() - start
         return self.summary
 

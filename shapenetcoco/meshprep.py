@@ -29,6 +29,7 @@ class PreparedMesh:
     diagonal: float         # bounding-box diagonal, file units
     faces: int
     vertices: int
+    warnings: tuple[str, ...] = ()  # textures dropped and why
 
 
 def nocs_transform(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, float]:
@@ -67,14 +68,17 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         assert source_dir is not None
         obj = procedural.write_obj(model, source_dir)
         centre, diagonal = nocs_transform(model.vertices, model.faces)
-        return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices))
+        return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices), ())
     path = Path(item.path)
     mesh = load_checked(path)
     centre, diagonal = nocs_transform(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     if not diagonal > 0:
         raise MeshError(f"mesh {path} has a zero-size bounding box (all vertices at one point)")
+    warnings: list[str] = []
     if path.suffix.lower() == ".obj":
-        obj = path
+        from .textures import sanitise
+
+        obj, warnings = sanitise(path, Path(item.asset_root or path.parent), work)
     else:
         out = work / "mesh"
         if out.exists():
@@ -86,4 +90,4 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
             full.export(str(obj), file_type="obj", include_texture=True)
         except Exception as exc:
             raise MeshError(f"cannot convert {path} to OBJ: {type(exc).__name__}: {exc}") from exc
-    return PreparedMesh(obj, centre, diagonal, len(mesh.faces), len(mesh.vertices))
+    return PreparedMesh(obj, centre, diagonal, len(mesh.faces), len(mesh.vertices), tuple(warnings))

@@ -28,6 +28,7 @@ class MeshItem:
     model_id: str
     path: Path | None = None
     procedural: tuple[str, int, int] | None = field(default=None)
+    asset_root: Path | None = None  # textures must lie inside this folder (None: the mesh's folder)
 
     @property
     def key(self) -> str:

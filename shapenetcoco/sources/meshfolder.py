@@ -43,6 +43,6 @@ def list_models(root: Path, category: Category, limit: int | None = None) -> lis
             n += 1
             model_id = f"{safe_id(base)}-{n}"
         used.add(model_id)
-        items.append(MeshItem(category.name, category.synset, model_id, path=path))
+        items.append(MeshItem(category.name, category.synset, model_id, path=path, asset_root=Path(root)))
     items.sort(key=lambda i: i.model_id)
     return items[:limit] if limit is not None else items

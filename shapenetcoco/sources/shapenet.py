@@ -62,7 +62,8 @@ def list_models(root: Path, category: Category, limit: int | None = None) -> lis
         if safe_id(entry.name) != entry.name:  # spaces, newlines...: not a ShapeNet id
             warnings.warn(f"skipping model folder {entry.path!r}: not a plain model id")
             continue
-        items.append(MeshItem(category.name, category.synset, entry.name, path=found[1]))
+        items.append(MeshItem(category.name, category.synset, entry.name, path=found[1],
+                              asset_root=Path(entry.path)))
         if limit is not None and len(items) >= limit:
             break
     return items

@@ -1,0 +1,122 @@
+"""SegNet with skip connections, and the permutation-equivariant multi-view network.
+
+``SegNet``: a VGG16-BN-like encoder (blocks of 2, 2, 3, 3, 3 conv3x3-BN-ReLU
+with 64, 128, 256, 512, 512 channels, times ``width``), each block ending in a
+2x2 max pool whose indices the mirrored decoder uses to unpool; every decoder
+block concatenates the unpooled features with the encoder block's features of
+the same resolution (skip connection) before its convolutions. The last
+decoder block ends in a 3x3 convolution to the 11 output channels (raw:
+NOCS and peeled colour as values, masks as logits; initialised near 0.5 and
+p = 0.5). Pools use ``ceil_mode``,
+so any size from 32x24 up works.
+
+``MultiViewSegNet``: the same weights for every view; after each encoder block
+and each decoder block but the last, the mean over the views of the feature
+map is subtracted (the paper's average pool-subtract; the non-linearity is the
+next block's). Permuting the views permutes the outputs, any number of views.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import nn
+
+VGG16 = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))
+
+
+def conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+def widths(width: float, config=VGG16) -> list[int]:
+    return [max(2, int(round(c * width))) for c, _ in config]
+
+
+class SegNet(nn.Module):
+    """(N, 3, H, W) in [0, 1] -> (N, 11, H, W)."""
+
+    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16):
+        super().__init__()
+        chans = widths(width, config)
+        counts = [n for _, n in config]
+        self.encoder = nn.ModuleList()
+        cin = in_channels
+        for c, n in zip(chans, counts):
+            self.encoder.append(nn.Sequential(*[conv_bn_relu(cin if j == 0 else c, c) for j in range(n)]))
+            cin = c
+        self.pool = nn.MaxPool2d(2, 2, return_indices=True, ceil_mode=True)
+        self.unpool = nn.MaxUnpool2d(2, 2)
+        self.decoder = nn.ModuleList()
+        for k in reversed(range(len(chans))):
+            c, n = chans[k], counts[k]
+            cout = chans[k - 1] if k > 0 else chans[0]
+            layers = [conv_bn_relu(2 * c if j == 0 else c, c if j < n - 1 else cout) for j in range(n)]
+            if k == 0:
+                layers.append(nn.Conv2d(cout, out_channels, 3, padding=1))
+            self.decoder.append(nn.Sequential(*layers))
+        head = self.decoder[-1][-1]
+        with torch.no_grad():       # start near the middle of the NOCS cube, masks at p = 0.5
+            head.weight.mul_(0.1)
+            head.bias.fill_(0.5)
+            if out_channels == 11:
+                head.bias[[3, 7]] = 0.0
+        self.width = width
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor, mix: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+        """``mix`` (if given) is applied after every block but the last decoder block."""
+        mix = mix or (lambda f: f)
+        x = x - 0.5
+        stack = []
+        for block in self.encoder:
+            skip = block(x)
+            x, idx = self.pool(skip)
+            stack.append((skip, idx))
+            x = mix(x)
+        last = len(self.decoder) - 1
+        for j, block in enumerate(self.decoder):
+            skip, idx = stack.pop()
+            x = self.unpool(x, idx, output_size=skip.shape[-2:])
+            x = block(torch.cat([x, skip], dim=1))
+            if j < last:
+                x = mix(x)
+        return x
+
+
+def pool_subtract(features: torch.Tensor, batch: int, views: int) -> torch.Tensor:
+    """(B*V, C, h, w) -> the same minus the mean over the V views of each set."""
+    f = features.reshape(batch, views, *features.shape[1:])
+    return (f - f.mean(dim=1, keepdim=True)).reshape(features.shape)
+
+
+class MultiViewSegNet(nn.Module):
+    """(B, V, 3, H, W) -> (B, V, 11, H, W), permutation equivariant in V, any V >= 1."""
+
+    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16):
+        super().__init__()
+        self.net = SegNet(in_channels, out_channels, width, config)
+        self.width = width
+        self.out_channels = out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 5:
+            raise ValueError(f"expected (B, V, C, H, W), got shape {tuple(x.shape)}")
+        b, v = x.shape[:2]
+        y = self.net(x.reshape(b * v, *x.shape[2:]), mix=lambda f: pool_subtract(f, b, v))
+        return y.reshape(b, v, *y.shape[1:])
+
+
+def build(mode: str, width: float) -> nn.Module:
+    """``single`` -> SegNet, ``multi`` -> MultiViewSegNet."""
+    if mode == "single":
+        return SegNet(width=width)
+    if mode == "multi":
+        return MultiViewSegNet(width=width)
+    raise ValueError(f"mode must be single or multi, got {mode!r}")
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

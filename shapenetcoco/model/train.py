@@ -1,0 +1,232 @@
+"""Training: Adam (lr 1e-4), the combined mask + L2 loss, checkpoints and resume.
+
+A run folder holds ``last.pt`` (model, optimizer, config, epochs done and the
+loss history; written to a temporary file and renamed after every epoch) and
+``log.jsonl`` (one line per epoch: mean training loss and its parts,
+validation loss where the data has a val split, seconds). Running the same
+command again resumes after the last finished epoch (a larger ``epochs``
+trains further); a different config is refused. The data order and the views
+drawn depend only on (seed, epoch), so a resumed run equals an uninterrupted
+one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from . import losses, nets
+from .data import MultiViewDataset, ViewCountBatchSampler, ViewDataset, list_instances
+
+CHECKPOINT = "last.pt"
+LOG = "log.jsonl"
+# settings that may change when a run is resumed
+RESUMABLE = ("epochs", "device", "progress", "out", "data", "cache")
+
+
+class ConfigError(ValueError):
+    """A bad setting, or a resume with different settings."""
+
+
+@dataclass
+class TrainConfig:
+    data: str
+    out: str
+    category: str | None = None
+    mode: str = "single"          # single | multi
+    views: int = 5                # multi: views per set (fixed), or the most (variable)
+    variable: bool = False        # multi: a random number of views 1..views per batch
+    width_px: int = 64            # image size the network sees (nearest-neighbour resize)
+    height_px: int = 48
+    epochs: int = 10
+    batch_size: int = 2           # instances per batch (multi) or views per batch (single)
+    lr: float = 1e-4
+    seed: int = 0
+    width: float = 1.0            # channel multiplier of SegNet (0.25: a small CPU model)
+    loss: str = "mask-l2"         # mask-l2 | l2
+    source: str = "exr"           # exr | png
+    device: str = "auto"
+    progress: bool = True
+    cache: bool = True
+
+    def check(self) -> None:
+        if self.mode not in ("single", "multi"):
+            raise ConfigError(f"--mode: must be single or multi, got {self.mode!r}")
+        if self.loss not in losses.LOSSES:
+            raise ConfigError(f"--loss: must be one of {', '.join(losses.LOSSES)}, got {self.loss!r}")
+        if self.source not in ("exr", "png"):
+            raise ConfigError(f"--source: must be exr or png, got {self.source!r}")
+        for name in ("views", "width_px", "height_px", "epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_px', '').replace('_', '-')}: must be >= 1")
+        if self.width_px < 32 or self.height_px < 24:
+            raise ConfigError("--size: at least 32x24 (five 2x2 pools)")
+        if not (self.lr > 0) or not (self.width > 0):
+            raise ConfigError("--lr and --width-mult must be > 0")
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return (self.width_px, self.height_px)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def make_loader(cfg: TrainConfig, split: str, shuffle: bool, instances=None):
+    """A DataLoader over a split for the config's mode (None if the split is empty)."""
+    common = dict(category=cfg.category, size=cfg.size, source=cfg.source, cache=cfg.cache,
+                  instances=instances)
+    if cfg.mode == "single":
+        ds = ViewDataset(cfg.data, split, **common)
+        if len(ds) == 0:
+            return None
+        gen = torch.Generator()
+        gen.manual_seed(cfg.seed)
+        return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle, generator=gen, num_workers=0)
+    ds = MultiViewDataset(cfg.data, split, views=cfg.views, variable=cfg.variable and shuffle,
+                          shuffle_views=shuffle, seed=cfg.seed, **common)
+    if len(ds) == 0:
+        return None
+    sampler = ViewCountBatchSampler(ds, cfg.batch_size, shuffle=shuffle, seed=cfg.seed)
+    return DataLoader(ds, batch_sampler=sampler, num_workers=0)
+
+
+def set_epoch(loader, cfg: TrainConfig, epoch: int) -> None:
+    if cfg.mode == "multi":
+        loader.dataset.set_epoch(epoch)
+    else:
+        loader.generator.manual_seed(cfg.seed * 100003 + epoch)
+
+
+def save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    with open(tmp, "rb") as f:
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, device="cpu") -> dict:
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT
+    return torch.load(path, map_location=device, weights_only=False)
+
+
+def model_from_checkpoint(ckpt: dict, device="cpu") -> torch.nn.Module:
+    cfg = ckpt["config"]
+    model = nets.build(cfg["mode"], cfg["width"])
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval()
+
+
+def _config_diff(old: dict, new: dict) -> list[str]:
+    return [k for k in new if k not in RESUMABLE and old.get(k) != new[k]]
+
+
+def run_epoch(model, loader, loss_fn, opt=None, device="cpu", progress=None) -> dict:
+    """One pass; trains when ``opt`` is given. Returns mean loss and parts per sample."""
+    model.train(opt is not None)
+    sums: dict[str, float] = {}
+    count = 0
+    with torch.set_grad_enabled(opt is not None):
+        for batch in loader:
+            rgb, target = batch["rgb"].to(device), batch["target"].to(device)
+            pred = model(rgb)
+            loss, parts = loss_fn(pred, target)
+            if opt is not None:
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+            n = rgb.shape[0]
+            count += n
+            for k, v in {"loss": float(loss.detach()), **parts}.items():
+                sums[k] = sums.get(k, 0.0) + v * n
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(loss=f"{sums['loss'] / count:.4f}")
+    return {k: v / max(count, 1) for k, v in sums.items()}
+
+
+def train(cfg: TrainConfig, echo=print) -> dict:
+    """Train (or resume) the run in ``cfg.out``; returns the final checkpoint dict."""
+    cfg.check()
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    device = pick_device(cfg.device)
+    if not list_instances(cfg.data, "train", cfg.category):
+        raise ConfigError(f"DATA: no training instances of {cfg.category or 'any category'} in {cfg.data}")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = nets.build(cfg.mode, cfg.width).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history: list[dict] = []
+    start = 0
+    ckpt_path = out / CHECKPOINT
+    if ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path, device)
+        diff = _config_diff(ckpt["config"], asdict(cfg))
+        if diff:
+            raise ConfigError(f"{ckpt_path} was trained with other settings ({', '.join(diff)}); "
+                              "use another --out or the same settings")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        history = ckpt["history"]
+        start = ckpt["epoch"]
+        echo(f"resuming {ckpt_path} after epoch {start}")
+    # the log holds exactly the finished epochs
+    (out / LOG).write_text("".join(json.dumps(h) + "\n" for h in history))
+    if start >= cfg.epochs:
+        echo(f"already trained for {start} epochs (asked {cfg.epochs})")
+        return {"config": asdict(cfg), "epoch": start, "model": model.state_dict(), "history": history}
+    loader = make_loader(cfg, "train", shuffle=True)
+    val = make_loader(cfg, "val", shuffle=False)
+    loss_fn = losses.get(cfg.loss)
+    echo(f"training {cfg.mode}-view SegNet (width x{cfg.width}, {nets.count_parameters(model):,} parameters) "
+         f"on {len(loader.dataset)} {'views' if cfg.mode == 'single' else 'instances'} at "
+         f"{cfg.width_px}x{cfg.height_px}, {device}")
+    ckpt = None
+    for epoch in range(start, cfg.epochs):
+        torch.manual_seed(cfg.seed * 100003 + epoch)
+        set_epoch(loader, cfg, epoch)
+        t0 = time.time()
+        bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(loader), desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
+                       leave=False, dynamic_ncols=True)
+        stats = run_epoch(model, loader, loss_fn, opt, device, bar)
+        if bar is not None:
+            bar.close()
+        record = {"epoch": epoch + 1, "train": stats, "seconds": round(time.time() - t0, 2)}
+        if val is not None:
+            record["val"] = run_epoch(model, val, loss_fn, None, device)
+        history.append(record)
+        ckpt = {"config": asdict(cfg), "epoch": epoch + 1, "model": model.state_dict(),
+                "optimizer": opt.state_dict(), "history": history,
+                "versions": {"torch": torch.__version__}}
+        save_atomic(ckpt, ckpt_path)
+        with open(out / LOG, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        line = f"epoch {epoch + 1}/{cfg.epochs}: train loss {stats['loss']:.4f}"
+        if "val" in record:
+            line += f", val loss {record['val']['loss']:.4f}"
+        echo(line + f" ({record['seconds']:.1f} s)")
+    return ckpt
+
+
+def config_fields() -> list[str]:
+    return [f.name for f in fields(TrainConfig)]

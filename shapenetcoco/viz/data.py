@@ -1,0 +1,261 @@
+"""Find and read instances and datasets for previews; every failure names its file.
+
+An instance folder holds ``frame_XXXXXXXX_{Color_00,Color_01,NOXRayTL_00,NOXRayTL_01}.png``,
+``_Layers.exr`` and ``_CameraPose.json`` per view; a dataset folder holds
+``dataset.json`` and / or ``manifest.jsonl``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FRAME_RE = re.compile(r"^frame_(\d{8})_(.+)$")
+PNG_TYPES = ("Color_00", "Color_01", "NOXRayTL_00", "NOXRayTL_01")
+VIEW_FILES = tuple(f"{t}.png" for t in PNG_TYPES) + ("Layers.exr", "CameraPose.json")
+EXR_CHANNELS = ("nocs_00.R", "nocs_00.G", "nocs_00.B", "nocs_01.R", "nocs_01.G", "nocs_01.B",
+                "mask_00.Y", "mask_01.Y", "depth_00.Z", "depth_01.Z", "hits.Y")
+
+
+class PreviewError(Exception):
+    """A preview that cannot be made; ``code`` 2 = bad usage / not an instance or dataset, 1 = bad data."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
+
+
+def usage(message: str) -> PreviewError:
+    return PreviewError(message, code=2)
+
+
+def frame_name(index: int, kind: str) -> str:
+    return f"frame_{index:08d}_{kind}"
+
+
+def view_indices(folder: Path) -> list[int]:
+    """Sorted indices of every view that has at least one ``frame_XXXXXXXX_*`` file in ``folder``."""
+    found = set()
+    for p in folder.iterdir():
+        m = FRAME_RE.match(p.name)
+        if m:
+            found.add(int(m.group(1)))
+    return sorted(found)
+
+
+def kind_of(path: Path) -> str:
+    """'instance' or 'dataset'; PreviewError(code 2) for anything else."""
+    path = Path(path)
+    if not path.exists():
+        raise usage(f"PATH: {path} does not exist")
+    if not path.is_dir():
+        raise usage(f"PATH: {path} is a file, not an instance folder or a dataset folder")
+    try:
+        if view_indices(path):
+            return "instance"
+    except OSError as exc:
+        raise usage(f"PATH: cannot list {path}: {exc}") from None
+    if (path / "dataset.json").exists() or (path / "manifest.jsonl").exists():
+        return "dataset"
+    raise usage(f"PATH: {path} is neither an instance folder (frame_XXXXXXXX_* files) "
+                "nor a dataset folder (dataset.json / manifest.jsonl)")
+
+
+def read_json(path: Path) -> dict:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise PreviewError(f"{path}: missing file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PreviewError(f"{path}: corrupt JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise PreviewError(f"{path}: corrupt JSON (expected an object)")
+    return data
+
+
+def read_manifest(path: Path) -> list[dict]:
+    """Records of manifest.jsonl; a torn last line (killed writer) is skipped, any other bad line is an error."""
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        raise PreviewError(f"{path}: cannot read ({exc})") from None
+    lines = raw.split(b"\n")
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            if not isinstance(record, dict) or not {"split", "synset", "model_id"} <= set(record):
+                raise ValueError("expected an object with split, synset, model_id")
+        except (ValueError, UnicodeDecodeError) as exc:
+            if number == len(lines) and not raw.endswith(b"\n"):
+                continue  # torn last line of a killed run
+            raise PreviewError(f"{path}: corrupt line {number} ({exc})") from None
+        records.append(record)
+    return records
+
+
+def read_png(path: Path) -> np.ndarray:
+    """(H, W, 3) uint8 of a PNG; PreviewError naming the file if missing or unreadable."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            img.load()
+            return np.asarray(img.convert("RGB"))
+    except FileNotFoundError:
+        raise PreviewError(f"{path}: missing file") from None
+    except Exception as exc:  # PIL raises many kinds for truncated / corrupt files
+        raise PreviewError(f"{path}: corrupt image ({type(exc).__name__}: {exc})") from None
+
+
+def read_exr(path: Path, channels=EXR_CHANNELS) -> dict[str, np.ndarray]:
+    from ..io.exr import read_channels
+
+    if not Path(path).exists():
+        raise PreviewError(f"{path}: missing file")
+    try:
+        ch = read_channels(path)
+    except Exception as exc:
+        raise PreviewError(f"{path}: corrupt EXR ({exc})") from None
+    missing = [c for c in channels if c not in ch]
+    if missing:
+        raise PreviewError(f"{path}: lacks channel(s) {', '.join(missing)}")
+    shapes = {ch[c].shape for c in channels}
+    if len(shapes) != 1:
+        raise PreviewError(f"{path}: channels differ in size ({sorted(shapes)})")
+    return ch
+
+
+@dataclass
+class Instance:
+    """What the header of a contact sheet says about an instance folder."""
+
+    path: Path
+    views: list[int]
+    synset: str
+    model_id: str
+    split: str
+    category: str
+    seed: int | None = None
+    variant: str | None = None
+    dataset: Path | None = None
+    record: dict = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        return f"{self.synset}/{self.model_id}"
+
+
+def category_of(synset: str) -> str:
+    from .. import catalog
+
+    for cat in catalog.categories().values():
+        if cat.synset == synset:
+            return cat.name
+    return synset
+
+
+def find_instance(path: Path, dataset: Path | None = None, record: dict | None = None) -> Instance:
+    """An instance folder's views and identity; checks that every view has all six files."""
+    path = Path(path)
+    views = view_indices(path)
+    if not views:
+        raise PreviewError(f"{path}: no frame_XXXXXXXX_* files")
+    for v in views:
+        for kind in VIEW_FILES:
+            f = path / frame_name(v, kind)
+            if not f.is_file():
+                raise PreviewError(f"{f}: missing file (view {v} of {path})")
+    root = dataset
+    if root is None:
+        cand = path.parent.parent.parent
+        if (cand / "dataset.json").is_file() or (cand / "manifest.jsonl").is_file():
+            root = cand
+    seed = variant = None
+    if root is not None and record is None:
+        for r in read_manifest(root / "manifest.jsonl"):
+            if r.get("synset") == path.parent.name and r.get("model_id") == path.name:
+                record = r
+    if root is not None and (root / "dataset.json").is_file():
+        meta = read_json(root / "dataset.json")
+        seed, variant = meta.get("seed"), meta.get("variant")
+    record = record or {}
+    synset = record.get("synset", path.parent.name)
+    return Instance(path=path, views=views, synset=synset, model_id=record.get("model_id", path.name),
+                    split=record.get("split", path.parent.parent.name if root is not None else "?"),
+                    category=record.get("category") or category_of(synset), seed=seed, variant=variant,
+                    dataset=root, record=record)
+
+
+@dataclass
+class View:
+    """One view's maps. Arrays: (H, W, 3) uint8 for PNGs, (H, W) float32 for EXR channels."""
+
+    index: int
+    camera: dict
+    color_00: np.ndarray
+    color_01: np.ndarray
+    nocs_00_png: np.ndarray
+    nocs_01_png: np.ndarray
+    exr: dict
+
+    @property
+    def mask(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.exr["mask_00.Y"] > 0.5, self.exr["mask_01.Y"] > 0.5
+
+    def nocs(self, layer: str) -> np.ndarray:
+        """(H, W, 3) float32 NOCS of layer '00' or '01' (0 on the background)."""
+        return np.stack([self.exr[f"nocs_{layer}.{c}"] for c in "RGB"], axis=-1)
+
+
+def load_view(folder: Path, index: int) -> View:
+    camera = read_json(folder / frame_name(index, "CameraPose.json"))
+    pngs = [read_png(folder / frame_name(index, f"{t}.png")) for t in PNG_TYPES]
+    exr_path = folder / frame_name(index, "Layers.exr")
+    exr = read_exr(exr_path)
+    shape = exr["mask_00.Y"].shape
+    for t, img in zip(PNG_TYPES, pngs):
+        if img.shape[:2] != shape:
+            raise PreviewError(f"{folder / frame_name(index, t + '.png')}: size {img.shape[1]}x{img.shape[0]} "
+                               f"differs from {exr_path.name} ({shape[1]}x{shape[0]})")
+    return View(index, camera, *pngs, exr)
+
+
+def coverage(nocs_png: np.ndarray) -> float:
+    """Fraction of pixels the object covers in an 8-bit NOCS map (not pure white)."""
+    return float((nocs_png != 255).any(axis=-1).mean())
+
+
+@dataclass
+class Dataset:
+    path: Path
+    meta: dict
+    records: list[dict]
+
+    def instance_path(self, record: dict) -> Path:
+        return self.path / record["split"] / record["synset"] / record["model_id"]
+
+
+def load_dataset(path: Path) -> Dataset:
+    path = Path(path)
+    meta = read_json(path / "dataset.json") if (path / "dataset.json").exists() else {}
+    records = read_manifest(path / "manifest.jsonl")
+    if not records:
+        raise PreviewError(f"{path / 'manifest.jsonl'}: no instances listed"
+                           + ("" if (path / "manifest.jsonl").exists() else " (missing file)"))
+    seen, unique = set(), []
+    for r in records:  # a resumed run may list an instance twice; the last line wins
+        key = (r["synset"], r["model_id"])
+        if key in seen:
+            unique = [u for u in unique if (u["synset"], u["model_id"]) != key]
+        seen.add(key)
+        unique.append(r)
+    return Dataset(path, meta, unique)
