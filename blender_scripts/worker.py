@@ -42,6 +42,9 @@ import traceback
 
 import bpy
 from mathutils import Matrix
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from jobcheck import check_job  # noqa: E402
 import numpy as np
 import OpenEXR
 
@@ -527,6 +530,7 @@ def main() -> int:
         try:
             with open(path) as f:
                 job = json.load(f)
+            check_job(job)
             timings = run_job(job)
             answer = {"job": path, "ok": True, "timings": timings}
         except Exception as exc:  # reported to the parent, which records the failure

@@ -290,13 +290,22 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         if not Path(split_file).is_file():
             raise ArgError("--split-file", f"{split_file} is not a file")
         try:
-            split_of = splits.assign_from_file(keys, splits.read_split_file(Path(split_file)))
-        except splits.SplitError as exc:
+            mapping = splits.read_split_file(Path(split_file))
+        except (splits.SplitError, UnicodeDecodeError) as exc:
             raise ArgError("--split-file", str(exc)) from None
+        split_of = splits.assign_from_file(keys, mapping)
         items = [i for i in items if i.key in split_of]
         if not items:
             raise ArgError("--split-file", "names none of the instances found")
-        split_desc = {"file": str(Path(split_file).resolve())}
+        known = set(keys) | {k.split("/", 1)[1] for k in keys}
+        unknown = sorted(k for k in mapping if k not in known)
+        if unknown:
+            click.echo(f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
+                       f"(first: {unknown[0]}); they are ignored", err=True)
+        import hashlib
+
+        split_desc = {"file": str(Path(split_file).resolve()),
+                      "sha256": hashlib.sha256(Path(split_file).read_bytes()).hexdigest()}
     else:
         split_of = splits.assign_by_hash(keys, fractions)
         split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}

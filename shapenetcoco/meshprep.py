@@ -74,6 +74,12 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
     centre, diagonal = nocs_transform(np.asarray(mesh.vertices), np.asarray(mesh.faces))
     if not diagonal > 0:
         raise MeshError(f"mesh {path} has a zero-size bounding box (all vertices at one point)")
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if f.max() >= len(v) or f.min() < 0:
+        raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)")
+    areas = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    if not (areas > 1e-12 * diagonal ** 2).any():
+        raise MeshError(f"mesh {path} has only zero-area (degenerate) faces: nothing to render")
     warnings: list[str] = []
     if path.suffix.lower() == ".obj":
         from .textures import sanitise

@@ -207,7 +207,7 @@ drag: orbit · wheel: zoom · c: colour NOCS / RGB · +/-: point size · r: rese
     redraw();
   });
   window.addEventListener("resize", redraw);
-  
+  drawNow();
   document.body.setAttribute("data-renderer", renderer);
   document.body.setAttribute("data-points", String(n));
 })();

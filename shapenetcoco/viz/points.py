@@ -111,7 +111,15 @@ def render(xyz: np.ndarray, colours: np.ndarray, size: int, direction: np.ndarra
     shaded = np.clip(colours.astype(np.float64) * tone[:, None], 0, 255).astype(np.uint8)
     order = np.argsort(z, kind="stable")  # nearest first: rank i = i-th nearest point
     u, v, shaded = u[order], v[order], shaded[order]
-    n = len(order)
+    # points with the same splat corner cover the same square: only the nearest can show
+    near = (u > -splat) & (u < size) & (v > -splat) & (v < size)
+    u, v, shaded = u[near], v[near], shaded[near]
+    _, first_seen = np.unique((v + splat) * (size + splat) + (u + splat), return_index=True)
+    keep = np.sort(first_seen)  # return_index gives each corner's first (nearest) point
+    u, v, shaded = u[keep], v[keep], shaded[keep]
+    n = len(u)
+    if n == 0:
+        return image
     rank = np.arange(n, dtype=np.int64)
     keys = []
     for dv in range(splat):
@@ -131,6 +139,27 @@ def voxel_ids(xyz: np.ndarray, resolution: int = 64) -> np.ndarray:
     """Unique occupied voxel ids of NOCS points on a ``resolution``^3 grid over [0, 1]^3."""
     q = np.clip((np.asarray(xyz) * resolution).astype(np.int64), 0, resolution - 1)
     return np.unique((q[:, 0] * resolution + q[:, 1]) * resolution + q[:, 2])
+
+
+def completeness(reference: np.ndarray, xyz: np.ndarray, threshold: float = 0.01, sample: int = 20_000,
+                 max_tree: int = 200_000, seed: int = 0) -> float:
+    """Share of the (n, 3) ``reference`` points within ``threshold`` of the (m, 3) ``xyz`` points.
+
+    Estimated on a seeded random sample of ``sample`` reference points against at most
+    ``max_tree`` points of ``xyz``; 0 when ``xyz`` is empty.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(xyz) == 0 or len(reference) == 0:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    if len(reference) > sample:
+        reference = reference[rng.choice(len(reference), size=sample, replace=False)]
+    if len(xyz) > max_tree:
+        xyz = xyz[rng.choice(len(xyz), size=max_tree, replace=False)]
+    dist, _ = cKDTree(np.asarray(xyz, np.float64)).query(np.asarray(reference, np.float64), k=1,
+                                                         distance_upper_bound=threshold)
+    return float(np.mean(dist <= threshold))
 
 
 def write_ply(path: Path, cloud: Cloud, comments: list[str] = ()) -> None:

@@ -13,7 +13,7 @@ from PIL import Image, ImageDraw
 
 from . import draw as dr
 from .data import Dataset, Instance, PreviewError, coverage, find_instance, frame_name, load_view, read_png
-from .points import VIEWPOINTS, Cloud, render, view_cloud, voxel_ids
+from .points import VIEWPOINTS, Cloud, completeness, render, view_cloud, voxel_ids
 
 MARGIN = 16
 GAP = 6          # between panels of a row
@@ -97,33 +97,33 @@ def _row_label(view, instance_views: int) -> list:
     return lines
 
 
-def _column_header(draw, canvas, xs, y, tw, max_hits, layout_labels, row_label_w):
-    """Column labels at height ``y``; returns the header's height."""
-    height = 0
+def _column_header(draw, xs, y, tw, max_hits, layout_labels) -> None:
+    """Column labels at height ``y`` (the hits column with its colour legend, 1..max_hits)."""
     for (name, lines, _, _), x in zip(COLUMNS, xs):
-        block = [(lines[0], FONT, dr.INK), (lines[1], SMALL, dr.MUTED)]
+        room = tw + GAP - 4  # labels never run into the next column
+        block = [(ellipsize(lines[0], room, FONT), FONT, dr.INK), (ellipsize(lines[1], room, SMALL), SMALL, dr.MUTED)]
         box = dr.draw_lines(draw, (x, y), block, FONT)
         layout_labels.append({"text": lines[0], "column": name, "box": list(box)})
-        height = max(height, box[3] - y)
         if name == "hits":
             lut = dr.hits_colours(max_hits)
-            sw = max(3, min(18, tw // max(1, max_hits)))
+            sw = min(18.0, tw / max_hits)  # swatch width; the legend never exceeds the panel
             ly = box[3] + 3
             for k in range(1, max_hits + 1):
-                x0 = x + (k - 1) * sw
-                draw.rectangle((x0, ly, x0 + sw - 1, ly + 11), fill=tuple(int(c) for c in lut[k]))
-            draw.rectangle((x, ly, x + max_hits * sw - 1, ly + 11), outline=dr.MUTED)
-            label_step = 1 if sw >= 14 else max(1, int(np.ceil(14 / sw)))
+                x0, x1 = x + (k - 1) * sw, x + k * sw
+                draw.rectangle((round(x0), ly, max(round(x0), round(x1) - 1), ly + 11),
+                               fill=tuple(int(c) for c in lut[k]))
+            draw.rectangle((x, ly, round(x + max_hits * sw) - 1, ly + 11), outline=dr.MUTED)
+            room = dr.text_size(str(max_hits), 11)[0] + 6  # px per number
+            label_step = max(1, int(np.ceil(room / sw)))
             for k in range(1, max_hits + 1):
-                if (k - 1) % label_step == 0 or k == max_hits:
+                if ((k - 1) % label_step == 0 and max_hits - k >= label_step) or k == max_hits:
                     t = str(k)
-                    tw_ = dr.text_size(t, 11)[0]
-                    draw.text((x + (k - 1) * sw + (sw - tw_) / 2, ly + 13), t, font=dr.font(11), fill=dr.INK)
-            height = max(height, ly + 13 + dr.line_height(11) - y)
-    return height
+                    w = dr.text_size(t, 11)[0]
+                    draw.text((x + (k - 1) * sw + (sw - w) / 2, ly + 13), t, font=dr.font(11), fill=dr.INK)
 
 
-def _header_height(tw: int, max_hits: int) -> int:
+def _header_height() -> int:
+    """Height of the column header: label, sub-label, hits legend and its numbers."""
     h = dr.line_height(FONT) + 2 + dr.line_height(SMALL)
     return h + 3 + 13 + dr.line_height(11)
 
@@ -181,7 +181,7 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
             x += sbw + GAP  # the depth scale bar sits right of depth 01
     table_w = x - GAP + MARGIN
     row_h = [max(th, dr.block_size(labels[i], FONT)[1]) for i in rows]
-    header_h = _header_height(tw, max_hits)
+    header_h = _header_height()
 
     # cloud grid geometry
     ns = first_n_values(len(instance.views))
@@ -216,7 +216,7 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
     table_h = sum(row_h) + ROW_GAP * max(0, len(rows) - 1) + n_headers * (header_h + ROW_GAP)
     section_lines = wrap("Union point cloud of both layers of the first n views: NOCS positions coloured by NOCS, "
                          "orthographic, the same scale in every panel. Voxels: share of the all-view cloud's "
-                         "occupied 64^3 voxels; CD: Chamfer distance x100 to the all-view cloud (8000 points each).",
+                         "occupied 64^3 voxels. Complete: share of the all-view cloud's points within 0.01 of the n-view cloud.",
                          sheet_w - 2 * MARGIN, FONT)
     stats_lines = 4
     cloud_head_h = stats_lines * (dr.line_height(FONT) + 2)
@@ -236,10 +236,9 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
     y = MARGIN + head_h + 14
     for r, (index, rh) in enumerate(zip(rows, row_h)):
         if r % HEADER_EVERY == 0:
-            hh = _column_header(draw, canvas, xs, y, tw, max_hits, layout["labels"], row_label_w)
+            _column_header(draw, xs, y, tw, max_hits, layout["labels"])
             layout["headers"].append([MARGIN, y, table_w - MARGIN, y + header_h])
             y += header_h + ROW_GAP
-            del hh
         lbox = dr.draw_lines(draw, (MARGIN, y), labels[index], FONT)
         layout["row_labels"].append({"view": index, "text": labels[index][0][0], "box": list(lbox)})
         imgs = panels[index]
@@ -263,7 +262,6 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
     layout["cloud_title"] = {"text": section_lines[0], "box": list(box)}
     y = box[3] + 8
     all_xyz = cloud.xyz
-    ref = _prune(all_xyz, 8000, seed)
     ref_vox = voxel_ids(all_xyz) if len(all_xyz) else np.zeros(0, np.int64)
     x0 = MARGIN + cloud_label_w
     columns = []
@@ -272,21 +270,14 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
         sub = cloud.select(keep)
         vox = voxel_ids(sub.xyz) if len(sub) else np.zeros(0, np.int64)
         share = len(vox) / max(1, len(ref_vox))
-        if n == len(instance.views):
-            cd_text = "CD reference"
-        elif len(sub) and len(ref):
-            from ..chamfer import chamfer
-
-            cd_text = f"CD {100 * chamfer(_prune(sub.xyz, 8000, seed), ref):.3f}"
-        else:
-            cd_text = "CD -"
+        complete = 1.0 if n == len(instance.views) else completeness(all_xyz, sub.xyz, seed=seed)
         head = [(("all " if n == len(instance.views) else "first ") + f"{n} view{'s' if n > 1 else ''}", FONT + 1, dr.INK),
                 (f"{len(sub):,} points", FONT, dr.MUTED), (f"voxels {100 * share:.0f}%", FONT, dr.MUTED),
-                (cd_text, FONT, dr.MUTED)]
+                (f"complete {100 * complete:.1f}%", FONT, dr.MUTED)]
         x = x0 + j * (cs + GAP)
         hbox = dr.draw_lines(draw, (x, y), head, FONT)
         layout["cloud_columns"].append({"n": n, "text": head[0][0], "box": list(hbox), "points": int(len(sub)),
-                                        "voxel_share": share, "chamfer": cd_text})
+                                        "voxel_share": share, "complete": complete})
         columns.append((x, n, sub, share))
     y += cloud_head_h + 4
     for i, (vp_name, direction, up) in enumerate(VIEWPOINTS):
@@ -316,12 +307,6 @@ def ellipsize(text: str, width: int, size: int) -> str:
     while text and dr.text_size(text + "...", size)[0] > width:
         text = text[:-1]
     return text + "..."
-
-
-def _prune(xyz: np.ndarray, k: int, seed: int) -> np.ndarray:
-    from ..chamfer import prune
-
-    return prune(np.asarray(xyz, np.float64), k, seed)
 
 
 def dataset_grid(dataset: Dataset, n: int = 16, seed: int = 0, tile_width: int = 128,
