@@ -33,9 +33,11 @@ and gates on Transparent Depth == count - 1.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import shutil
 import sys
 import time
 import traceback
@@ -414,7 +416,11 @@ def render_to(scene, path: str, multilayer: bool) -> float:
     scene.render.filepath = path
     start = time.perf_counter()
     bpy.ops.render.render(write_still=True)
-    return time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    # Blender leaves a truncated file without an error when the disk fills up
+    if shutil.disk_usage(os.path.dirname(path)).free < 256 * 1024 or not os.path.getsize(path):
+        raise OSError(errno.ENOSPC, f"No space left on device while writing {path}")
+    return seconds
 
 
 def run_job(job: dict) -> dict:

@@ -45,6 +45,12 @@ def read_view(raw_dir: Path, index: int, layers: int) -> dict:
     """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count."""
     peel = exr.read_channels(raw_dir / f"peel_{index:04d}.exr")
     rgb = exr.read_channels(raw_dir / f"rgb_{index:04d}.exr")
+    needed = ["hits.X", "depth_0.X", "depth_last.X"] + [f"{n}.{c}" for n in ("nocs_0", "nocs_last", "albedo_last")
+                                                        for c in "RGB"]
+    missing = [c for c in needed if c not in peel] + [c for c in "RGBA" if c not in rgb]
+    if missing:
+        raise exr.ExrError(f"raw render of view {index} is incomplete (missing {', '.join(missing)}): "
+                           "truncated file, full disk?")
     hits = np.rint(peel["hits.X"]).astype(np.int32)
     mask = hits >= 1
     maps = {

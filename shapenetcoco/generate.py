@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from . import __version__, composite, meshprep, plan
 from .io import manifest as mf
+from .io.exr import ExrError
 from .render import RenderError, WorkerProcess
 from .sources.items import MeshItem
 from .splits import SPLITS
@@ -53,7 +54,7 @@ class DiskFull(OSError):
 
 
 DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
-MIN_FREE_BYTES = 16 * 1024 * 1024
+MIN_FREE_BYTES = 1024 * 1024
 
 
 def disk_full(out: Path, exc: BaseException) -> bool:
@@ -63,7 +64,9 @@ def disk_full(out: Path, exc: BaseException) -> bool:
         if isinstance(seen, OSError) and seen.errno in DISK_FULL_ERRNOS:
             return True
         seen = seen.__cause__ or seen.__context__
-    if isinstance(exc, (RenderError, OSError)):  # Blender reports a failed write in its own words
+    if isinstance(exc, RenderError) and ("No space left" in str(exc) or "[Errno 28]" in str(exc)):
+        return True
+    if isinstance(exc, (RenderError, OSError, ExrError)):  # a write that failed in other words
         try:
             return shutil.disk_usage(out).free < MIN_FREE_BYTES
         except OSError:

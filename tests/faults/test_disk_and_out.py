@@ -1,0 +1,86 @@
+"""A full disk, a read-only or missing OUT parent, files where folders belong, two runs at once."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from conftest import SMALL, instances, run_cli
+from shapenetcoco.verify import verify
+
+ARGS = ["--limit", "3", "--categories", "cars,chairs", "--views", "2", "--seed", "31", *SMALL]
+
+
+@contextlib.contextmanager
+def tmpfs(path: Path, size: str, readonly: bool = False):
+    path.mkdir(parents=True, exist_ok=True)
+    options = f"size={size}" + (",ro" if readonly else "")
+    mount = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
+                           capture_output=True, text=True)
+    if mount.returncode != 0:
+        pytest.fail(f"these tests mount a tmpfs (they run as root in CI): {mount.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def test_disk_full_stops_then_resumes(tmp_path):
+    full = tmp_path / "full"
+    run_cli("generate", full, *ARGS, check=0)
+    with tmpfs(tmp_path / "small", "3m") as disk:
+        out = disk / "out"
+        result = run_cli("generate", out, *ARGS)
+        assert result.returncode == 3, result.stderr
+        assert "full" in result.stderr and "run the same command again" in result.stderr
+        listed = instances(out)
+        assert 1 <= len(listed) < 6  # it filled mid-run
+        for record in listed:  # nothing half-written is listed
+            folder = out / record["split"] / record["synset"] / record["model_id"]
+            assert len(list(folder.iterdir())) == 12
+        assert not (out / ".partial").exists() or not any((out / ".partial").iterdir())
+        subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
+        again = run_cli("generate", out, *ARGS)
+        assert again.returncode == 0, again.stderr
+        assert {r["model_id"]: r["files"] for r in instances(out)} == \
+            {r["model_id"]: r["files"] for r in instances(full)}
+        report = verify(out, progress=False)
+        assert report.ok, [f"{p.path}: {p.message}" for p in report.all_problems()]
+
+
+def one_line_exit_2(result, needle: str) -> None:
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], result.stderr
+
+
+def test_read_only_out(tmp_path):
+    with tmpfs(tmp_path / "ro", "1m", readonly=True) as disk:
+        one_line_exit_2(run_cli("generate", disk / "out", *ARGS), "not writable")
+
+
+def test_missing_parent_and_files_in_the_way(tmp_path):
+    one_line_exit_2(run_cli("generate", tmp_path / "no" / "such" / "out", *ARGS), "does not exist")
+    (tmp_path / "file").write_text("x")
+    one_line_exit_2(run_cli("generate", tmp_path / "file", *ARGS), "not a folder")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "train").write_text("not a folder")
+    one_line_exit_2(run_cli("generate", out, *ARGS), "train")
+    (out / "train").unlink()
+    (out / "manifest.jsonl").mkdir()
+    one_line_exit_2(run_cli("generate", out, *ARGS), "manifest.jsonl")
+    assert not (out / ".logs").exists()  # refused before any work
+
+
+def test_stale_lock_of_a_dead_run_is_not_a_deadlock(tmp_path):
+    """flock dies with its holder: a lock file left by a killed run does not block."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".lock").write_text("pid 12345 on deadhost\n")
+    run_cli("generate", out, *ARGS[:2], "--categories", "cars", "--views", "1", *SMALL, check=0)
+    assert len(instances(out)) == 3
