@@ -43,6 +43,8 @@ def load_checked(path: Path) -> trimesh.Trimesh:
     """Load with trimesh without merging or reordering; MeshError on anything unusable."""
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
+    except IndexError as exc:
+        raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from exc
     except Exception as exc:  # trimesh raises many types on bad files
         raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
