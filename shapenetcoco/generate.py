@@ -138,6 +138,75 @@ def instance_dir(out: Path, split: str, item: MeshItem) -> Path:
     return path
 
 
+@dataclass
+class Built:
+    """An instance written into its partial folder, ready to be installed by the driver."""
+
+    partial: str
+    record: dict
+    timings: dict
+
+
+def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
+    """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
+    input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
+    try:
+        return f"sources/{item.key}/{path.relative_to(partial / 'source')}"
+    except ValueError:
+        return str(Path(item.path).resolve())
+
+
+def build_instance(out: Path, config: dict, item: MeshItem, split: str, background, worker: WorkerProcess,
+                   warn=lambda message: None) -> Built:
+    """Render one instance and write all its files into ``OUT/.partial/<synset>_<id>/``.
+
+    Runs wherever the executor puts it (a thread here, a Ray actor on another
+    node): it never touches the manifest or the final folders.
+    """
+    out = Path(out)
+    partial = out / ".partial" / f"{item.synset}_{item.model_id}"
+    shutil.rmtree(partial, ignore_errors=True)
+    raw, inst, source = partial / "raw", partial / "instance", partial / "source"
+    for d in (raw, inst):
+        d.mkdir(parents=True)
+    t0 = time.perf_counter()
+    mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
+    job, meta, backgrounds = plan.build_job(item, mesh, config, str(raw), background)
+    for warning in mesh.warnings:
+        warn(f"warning: {item.key}: {warning}")
+    for view_meta in meta:
+        for warning in view_meta.get("background_warnings", ()):
+            warn(f"warning: {item.key}: background skipped: {warning}")
+    job_path = partial / "job.json"
+    job_path.write_text(json.dumps(job, indent=1))
+    t1 = time.perf_counter()
+    timings = worker.run(job_path, float(config["timeout"]))
+    t2 = time.perf_counter()
+    for view, view_meta, bg in zip(job["views"], meta, backgrounds):
+        composite.write_view(raw, inst, job, view, view_meta, bg, half=bool(config.get("half")),
+                             all_layers=int(config["layers"]) > 1)
+    shutil.rmtree(raw)
+    t3 = time.perf_counter()
+    records = {f"{split}/{item.key}/{p.name}": mf.sync_and_hash(p) for p in sorted(inst.iterdir())}
+    if source.exists():
+        records.update({f"sources/{item.key}/{p.name}": mf.sync_and_hash(p) for p in sorted(source.iterdir())})
+        mf.sync_dir(source)
+    mf.sync_dir(inst)
+    stored_job = dict(job, raw_dir=None)
+    stored_job["mesh"] = dict(job["mesh"], path=portable_mesh_path(Path(job["mesh"]["path"]), partial, item))
+    (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
+    records[f"jobs/{item.key}.json"] = mf.sync_and_hash(partial / "job.stored.json")
+    record = {"split": split, "category": item.category, "synset": item.synset,
+              "model_id": item.model_id, "views": len(job["views"]),
+              "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
+              "nocs": job["nocs"], "faces": mesh.faces, "files": records}
+    if mesh.warnings:
+        record["warnings"] = list(mesh.warnings)
+    timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,
+                    "finalize": time.perf_counter() - t3})
+    return Built(str(partial), record, timings)
+
+
 class Generator:
     def __init__(self, out: Path, config: dict, items: list[MeshItem], split_of: dict[str, str],
                  background=None, progress: bool = True):
@@ -224,87 +293,44 @@ class Generator:
         return proc
 
     def make(self, item: MeshItem) -> dict:
-        """Render and write one instance; returns phase timings. Raises on failure."""
-        partial = self.out / ".partial" / f"{item.synset}_{item.model_id}"
-        shutil.rmtree(partial, ignore_errors=True)
-        raw, inst, source = partial / "raw", partial / "instance", partial / "source"
-        for d in (raw, inst):
-            d.mkdir(parents=True)
-        t0 = time.perf_counter()
-        mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
+        """Render, write and install one instance; returns phase timings. Raises on failure."""
         background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
-        job, meta, backgrounds = plan.build_job(item, mesh, self.config, str(raw), background)
-        for warning in mesh.warnings:
-            with self.lock:
-                tqdm.write(f"warning: {item.key}: {warning}", file=sys.stderr)
-        for view_meta in meta:
-            for warning in view_meta.get("background_warnings", ()):
-                with self.lock:
-                    tqdm.write(f"warning: {item.key}: background skipped: {warning}", file=sys.stderr)
-        job_path = partial / "job.json"
-        job_path.write_text(json.dumps(job, indent=1))
-        t1 = time.perf_counter()
-        timings = self.worker().run(job_path, float(self.config["timeout"]))
-        t2 = time.perf_counter()
-        files: list[Path] = []
-        for view, view_meta, bg in zip(job["views"], meta, backgrounds):
-            files += composite.write_view(raw, inst, job, view, view_meta, bg,
-                                          half=bool(self.config.get("half")),
-                                          all_layers=int(self.config["layers"]) > 1)
-        shutil.rmtree(raw)
-        t3 = time.perf_counter()
-        self.finalize(item, partial, inst, source, job, meta, mesh)
-        timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,
-                        "finalize": time.perf_counter() - t3})
-        return timings
+        built = build_instance(self.out, self.config, item, self.split_of[item.key], background,
+                               self.worker(), self.warn)
+        self.install(built)
+        return built.timings
 
-    def finalize(self, item, partial, inst, source, job, meta, mesh) -> None:
-        split = self.split_of[item.key]
-        final = instance_dir(self.out, split, item)
-        records = {}
-        inst_files = sorted(inst.iterdir())
-        records.update({f"{split}/{item.key}/{p.name}": mf.sync_and_hash(p) for p in inst_files})
-        if source.exists():
-            records.update({f"sources/{item.key}/{p.name}": mf.sync_and_hash(p)
-                            for p in sorted(source.iterdir())})
-            mf.sync_dir(source)
-        mf.sync_dir(inst)
-        stored_job = dict(job, raw_dir=None)
-        stored_job["mesh"] = dict(job["mesh"], path=self.portable(Path(job["mesh"]["path"]), partial, item))
-        job_rel = f"jobs/{item.key}.json"
-        (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
-        records[job_rel] = mf.sync_and_hash(partial / "job.stored.json")
-        record = {"split": split, "category": item.category, "synset": item.synset,
-                  "model_id": item.model_id, "views": len(job["views"]),
-                  "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
-                  "nocs": job["nocs"], "faces": mesh.faces, "files": records}
-        if mesh.warnings:
-            record["warnings"] = list(mesh.warnings)
+    def warn(self, message: str) -> None:
+        with self.lock:
+            tqdm.write(message, file=sys.stderr)
+
+    def install(self, built: "Built") -> None:
+        """Move a built instance into place and list it: the only writer of the manifest."""
+        t0 = time.perf_counter()
+        partial = Path(built.partial)
+        record = built.record
+        key = f"{record['synset']}/{record['model_id']}"
+        source = partial / "source"
+        final = self.out / record["split"] / record["synset"] / record["model_id"]
+        if not final.resolve().is_relative_to(self.out.resolve()):
+            raise ValueError(f"model id {record['model_id']!r} would leave the output folder")
         with self.lock:
             if source.exists():
-                dest = self.out / "sources" / item.synset / item.model_id
+                dest = self.out / "sources" / key
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 shutil.rmtree(dest, ignore_errors=True)
                 os.replace(source, dest)
-            job_dest = self.out / job_rel
+            job_dest = self.out / "jobs" / f"{key}.json"
             job_dest.parent.mkdir(parents=True, exist_ok=True)
             os.replace(partial / "job.stored.json", job_dest)
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():
                 shutil.rmtree(final)
-            os.replace(inst, final)
+            os.replace(partial / "instance", final)
             mf.sync_dir(final.parent)
             mf.append_line(self.out / "manifest.jsonl", record)
         shutil.rmtree(partial, ignore_errors=True)
-
-    def portable(self, path: Path, partial: Path, item: MeshItem) -> str:
-        """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
-        input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
-        try:
-            rel = path.relative_to(partial / "source")
-            return f"sources/{item.key}/{rel}"
-        except ValueError:
-            return str(Path(item.path).resolve())
+        built.timings["finalize"] = built.timings.get("finalize", 0.0) + time.perf_counter() - t0
 
     def fail(self, item: MeshItem, exc: BaseException) -> None:
         shutil.rmtree(self.out / ".partial" / f"{item.synset}_{item.model_id}", ignore_errors=True)
@@ -393,7 +419,12 @@ class Generator:
         return self.summary
 
     def write_splits_and_counts(self) -> None:
-        records = mf.read_lines(self.out / "manifest.jsonl")
+        """Sort the manifest by key (the same bytes whatever the order instances finished in,
+        and for merged shards), then write the splits and dataset.json's counts."""
+        records = sorted(mf.read_lines(self.out / "manifest.jsonl"), key=lambda r: (r["synset"], r["model_id"]))
+        lines = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)
+        if lines.encode() != (self.out / "manifest.jsonl").read_bytes():
+            mf.write_atomic(self.out / "manifest.jsonl", lines)
         (self.out / "splits").mkdir(exist_ok=True)
         per_split = {s: sorted(f"{r['synset']}/{r['model_id']}" for r in records if r["split"] == s)
                      for s in SPLITS}
