@@ -63,6 +63,10 @@ def check_job(job) -> None:
     _number("render.layers", _get(render, "layers", "render."), 1, 64, integer=True)
     _number("render.seed", _get(render, "seed", "render."), 0, 2**32 - 1, integer=True)
     _number("render.max_bounces", render.get("max_bounces", 3), 0, 1024, integer=True)
+    if render.get("device", "cpu") not in ("cpu", "cuda", "optix", "auto"):
+        raise JobError(f"render.device: {render.get('device')!r} is not cpu, cuda, optix or auto")
+    if render.get("engine", "cycles") not in ("cycles", "eevee"):
+        raise JobError(f"render.engine: {render.get('engine')!r} is not cycles or eevee")
     if render.get("denoise", "fast") not in ("fast", "accurate", "none"):
         raise JobError(f"render.denoise: {render.get('denoise')!r} is not fast, accurate or none")
     near = _number("render.clip_start", _get(render, "clip_start", "render."), 1e-12)

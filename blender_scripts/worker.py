@@ -88,12 +88,50 @@ def setup_render(scene, settings: dict) -> None:
     scene.view_settings.exposure = 0.0
     scene.view_settings.gamma = 1.0
     cycles = scene.cycles
-    cycles.device = "CPU"
     cycles.seed = int(settings.get("seed", 0)) % (2**31)
     cycles.use_animated_seed = False
     cycles.use_adaptive_sampling = False
     cycles.sample_offset = 0
     cycles.use_auto_tile = False
+
+
+def setup_device(scene, device: str) -> str:
+    """Cycles device: "cpu", "cuda", "optix" or "auto" (OptiX, then CUDA, then the CPU).
+    Returns the device used; raises when a GPU kind was asked for and none is present."""
+    if device == "cpu":
+        scene.cycles.device = "CPU"
+        return "cpu"
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    for kind in (["OPTIX", "CUDA"] if device == "auto" else [device.upper()]):
+        try:
+            prefs.compute_device_type = kind
+        except TypeError:
+            continue
+        prefs.get_devices()
+        gpus = [d for d in prefs.devices if d.type == kind]
+        if gpus:
+            for d in prefs.devices:
+                d.use = d.type == kind
+            scene.cycles.device = "GPU"
+            return kind.lower()
+    if device == "auto":
+        scene.cycles.device = "CPU"
+        return "cpu"
+    raise RuntimeError(f"--device {device}: Cycles finds no {device.upper()} device on this machine")
+
+
+def set_rgb_engine(scene, settings: dict) -> None:
+    """Cycles (default) or EEVEE for the shaded RGB; the maps always come from Cycles."""
+    if settings.get("engine", "cycles") == "eevee":
+        for name in ("BLENDER_EEVEE", "BLENDER_EEVEE_NEXT"):
+            try:
+                scene.render.engine = name
+                break
+            except TypeError:
+                continue
+        scene.eevee.taa_render_samples = int(settings["samples"])
+    else:
+        scene.render.engine = "CYCLES"
 
 
 def set_shading_quality(scene, settings: dict) -> None:
@@ -431,6 +469,7 @@ def run_job(job: dict) -> dict:
     settings = job["render"]
     width, height = settings["width"], settings["height"]
     setup_render(scene, settings)
+    device = setup_device(scene, settings.get("device", "cpu"))
     setup_world(scene, job.get("world", {}))
     objects = import_mesh(job["mesh"]["path"])
     cam = make_camera(scene, settings)
@@ -440,6 +479,7 @@ def run_job(job: dict) -> dict:
     views = job["views"]
 
     if settings.get("rgb", True):
+        set_rgb_engine(scene, settings)
         set_shading_quality(scene, settings)
         lights: list = []
         for view in views:
@@ -448,6 +488,7 @@ def run_job(job: dict) -> dict:
             timings["rgb"] += render_to(scene, os.path.join(raw, f"rgb_{view['index']:04d}.exr"), False)
         for obj in lights:
             obj.hide_render = True
+        scene.render.engine = "CYCLES"
 
     t1 = time.perf_counter()
     layers = int(settings.get("layers", 1))
@@ -497,7 +538,21 @@ def run_job(job: dict) -> dict:
         if name.startswith("count"):
             os.remove(os.path.join(raw, name))
     timings["total"] = time.perf_counter() - t0
+    timings["device"] = device
+    timings["rss_mb"] = rss_mb()
     return timings
+
+
+def rss_mb() -> float:
+    """Resident memory of this worker in MB (Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return 0.0
 
 
 def watch_parent() -> None:

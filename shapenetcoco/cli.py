@@ -87,11 +87,20 @@ def main() -> None:
 @click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
 @click.option("--memory-limit", type=int, help="Address-space cap per Blender worker, in MB (a mesh over it fails).")
+@click.option("--device", type=click.Choice(["cpu", "cuda", "optix", "auto"]), default="cpu", show_default=True,
+              help="Cycles device (auto: OptiX, then CUDA, then the CPU).")
+@click.option("--gpus", help="GPU indices, e.g. 0,1: worker k renders on GPU gpus[k % n].")
+@click.option("--engine", type=click.Choice(["cycles", "eevee"]), default="cycles", show_default=True,
+              help="Renderer of the RGB images (the maps always come from Cycles' peeling).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="Local process pool, or a Ray cluster (OUT on a filesystem every node sees).")
+@click.option("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: start a local one).")
+@click.option("--shard", help="I/N: only the I-th of N stable, disjoint parts of the instances (0 <= I < N).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
              coco_annotations, split_text, split_file, workers, seed, timeout, half, memory_limit,
-             no_progress):
+             device, gpus, engine, executor, ray_address, shard, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .generate import DatasetBusy, DatasetMismatch, Generator
 
@@ -104,11 +113,20 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             if memory_limit < 256:
                 raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
             config["memory_limit_mb"] = memory_limit
+        gpu_list = parse_gpus(gpus)
+        if device != "cpu":
+            check_device(device)
+        config.update(device=device, engine=engine, executor=executor)
+        if shard is not None:
+            index, count = parse_shard(shard)
+            items = [i for i in items if splits.shard_of(i.key, count) == index]
+            config["shard"] = [index, count]
+        runner = make_executor(executor, ray_address, workers, config, gpu_list)
         gen = Generator(out, config, items, split_of, background, progress=not no_progress)
         gen.prepare_out()
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
-    summary = gen.run(workers=workers)
+    summary = gen.run(workers=workers, executor=runner)
     click.echo(summary.line(), err=True)
     if summary.stopped:
         click.echo(f"stopped: {summary.stopped}", err=True)
@@ -310,7 +328,7 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         split_of = splits.assign_by_hash(keys, fractions)
         split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}
 
-    config.update(seed=seed, timeout=timeout, workers=workers, half=bool(half),
+    config.update(seed=seed, timeout=timeout, workers=workers, half=bool(half), out=str(out.resolve()),
                   categories=[c.name for c in cats], limit=limit, source=source_desc,
                   background=describe_background(background),
                   split=split_desc, threads=max(1, (os.cpu_count() or 1) // workers))
@@ -339,6 +357,63 @@ def chamfer(a, b, max_points, seed):
     click.echo(f"chamfer {d:.8g}  x100 {100 * d:.6g}  ({len(pa)} vs {len(pb)} points)")
 
 
+def parse_gpus(text: str | None) -> list[int]:
+    if not text:
+        return []
+    try:
+        gpus = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise ArgError("--gpus", f"expected indices like 0,1, got {text!r}") from None
+    if any(g < 0 for g in gpus):
+        raise ArgError("--gpus", "indices must be >= 0")
+    return gpus
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ArgError("--shard", f"expected I/N like 0/4, got {text!r}") from None
+    if not (count >= 1 and 0 <= index < count):
+        raise ArgError("--shard", f"expected 0 <= I < N, got {text!r}")
+    return index, count
+
+
+def check_device(device: str) -> None:
+    """Ask Cycles (in a short Blender process) which GPU kinds it finds; ArgError if the one asked for is absent."""
+    import json
+    import subprocess
+
+    from .render import WORKER_SCRIPT
+
+    probe = WORKER_SCRIPT.with_name("devices.py")
+    out = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True, timeout=120)
+    try:
+        found = json.loads(out.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        raise ArgError("--device", f"could not query Cycles' devices: {out.stderr.strip()[-200:]}") from None
+    if device in ("cuda", "optix") and not found.get(device.upper()):
+        kinds = ", ".join(k.lower() for k, v in found.items() if v) or "none"
+        raise ArgError("--device", f"no {device.upper()} device found by Cycles (GPU kinds here: {kinds}); "
+                       "use --device cpu or auto")
+
+
+def make_executor(kind: str, address: str | None, workers: int, config: dict, gpus: list[int]):
+    from .executors import LocalExecutor, RayExecutor
+
+    if kind == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ArgError("--executor", "ray is not installed: pip install -e '.[ray]'") from None
+        return RayExecutor(address, workers if workers > 1 else None, int(config.get("threads", 1)),
+                           config.get("memory_limit_mb"), gpus_per_task=1.0 if config["device"] != "cpu" else 0.0)
+    if address:
+        raise ArgError("--ray-address", "only with --executor ray")
+    return LocalExecutor(workers, int(config.get("threads", 0)), config.get("memory_limit_mb"),
+                         Path(config["out"]) / ".logs", gpus)
+
+
 def describe_background(background) -> dict:
     if background is None:
         return {"kind": "white"}
@@ -349,7 +424,7 @@ def describe_background(background) -> dict:
 
 # Commands that live in their own modules; each module exposes ``command`` (a click
 # command or group) and keeps heavy imports (torch, ...) inside the command bodies.
-PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.model.cli")
+PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.merge", "shapenetcoco.model.cli")
 
 
 def _register_plugins() -> None:

@@ -38,7 +38,8 @@ from .sources.items import MeshItem
 from .splits import SPLITS
 
 # settings that change how a run goes, not what it makes: ignored when resuming
-RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", "limit", "categories")
+RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", "limit", "categories",
+                "device", "gpus", "shard", "executor", "ray_address", "out")
 
 
 class DatasetMismatch(ValueError):
@@ -64,9 +65,9 @@ def disk_full(out: Path, exc: BaseException) -> bool:
         if isinstance(seen, OSError) and seen.errno in DISK_FULL_ERRNOS:
             return True
         seen = seen.__cause__ or seen.__context__
-    if isinstance(exc, RenderError) and ("No space left" in str(exc) or "[Errno 28]" in str(exc)):
+    if isinstance(exc, (RenderError, RemoteError)) and ("No space left" in str(exc) or "[Errno 28]" in str(exc)):
         return True
-    if isinstance(exc, (RenderError, OSError, ExrError)):  # a write that failed in other words
+    if isinstance(exc, (RenderError, RemoteError, OSError, ExrError)):  # a write that failed in other words
         try:
             return shutil.disk_usage(out).free < MIN_FREE_BYTES
         except OSError:
@@ -136,6 +137,15 @@ def instance_dir(out: Path, split: str, item: MeshItem) -> Path:
     if not path.resolve().is_relative_to(out.resolve()):
         raise ValueError(f"model id {item.model_id!r} would leave the output folder")
     return path
+
+
+class RemoteError(RuntimeError):
+    """A failure reported by a build that ran elsewhere (a Ray actor); its text is the reason."""
+
+
+def failure_reason(exc: BaseException) -> str:
+    known = (meshprep.MeshError, RenderError, composite.EmptyView, RemoteError)
+    return str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
 
 
 @dataclass
@@ -217,8 +227,6 @@ class Generator:
         self.background = background
         self.progress = progress
         self.lock = threading.Lock()
-        self.local = threading.local()
-        self.workers: list[WorkerProcess] = []
         self.summary = Summary()
         self.done: set[str] | None = None  # keys already in the manifest, set by prepare_out
 
@@ -281,25 +289,6 @@ class Generator:
 
     # ------------------------------------------------------------------ one instance
 
-    def worker(self) -> WorkerProcess:
-        proc = getattr(self.local, "proc", None)
-        if proc is None:
-            with self.lock:
-                proc = WorkerProcess(self.out / ".logs" / f"worker{len(self.workers)}.log",
-                                     threads=int(self.config.get("threads", 0)),
-                                     memory_limit_mb=self.config.get("memory_limit_mb"))
-                self.workers.append(proc)
-            self.local.proc = proc
-        return proc
-
-    def make(self, item: MeshItem) -> dict:
-        """Render, write and install one instance; returns phase timings. Raises on failure."""
-        background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
-        built = build_instance(self.out, self.config, item, self.split_of[item.key], background,
-                               self.worker(), self.warn)
-        self.install(built)
-        return built.timings
-
     def warn(self, message: str) -> None:
         with self.lock:
             tqdm.write(message, file=sys.stderr)
@@ -341,8 +330,7 @@ class Generator:
                                         f"writing {item.key}; nothing half-written is listed. Free some "
                                         "space and run the same command again to finish the job")
             return
-        known = (meshprep.MeshError, RenderError, composite.EmptyView)
-        reason = str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
+        reason = failure_reason(exc)
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
                   "source": str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)},
                   "reason": reason}
@@ -360,31 +348,43 @@ class Generator:
 
     # ------------------------------------------------------------------ run
 
-    def run(self, workers: int = 1) -> Summary:
+    def background_for(self, item: MeshItem):
+        return self.background.get(item.category) if isinstance(self.background, dict) else self.background
+
+    def run(self, workers: int = 1, executor=None) -> Summary:
+        """Build every unfinished instance with ``executor`` (default: a local pool of
+        ``workers`` Blender processes) and install the results as they come."""
+        from .executors import LocalExecutor
+
         start = time.perf_counter()
         done = self.done if self.done is not None else self.prepare_out()
         (self.out / "failures.jsonl").unlink(missing_ok=True)  # failures of this run only; retried
         todo = [i for i in self.items if i.key not in done]
+        if len({i.key for i in todo}) != len(todo):
+            raise ValueError("an instance is listed twice")
         self.summary.skipped = len(self.items) - len(todo)
         views = int(self.config["views"])
+        (self.out / ".logs").mkdir(exist_ok=True)
         bar = tqdm(total=len(todo), unit="inst", disable=not self.progress, dynamic_ncols=True,
                    desc="generate", file=sys.stderr)
 
-        def task(item: MeshItem) -> None:
-            if self.summary.stopped:
-                return  # disk full: start nothing new
-            try:
-                timings = self.make(item)
-            except Exception as exc:  # every failure is recorded; the run goes on
+        def on_result(item: MeshItem, built, exc) -> None:
+            if exc is None:
+                try:
+                    self.install(built)
+                except Exception as install_error:
+                    exc = install_error
+            if exc is not None:
                 self.fail(item, exc)
             else:
                 with self.lock:
                     self.summary.made += 1
                     self.summary.views += views
-                    for k, v in timings.items():
-                        self.summary.phases[k] = self.summary.phases.get(k, 0.0) + v
+                    for k, v in built.timings.items():
+                        if isinstance(v, (int, float)) and k != "rss_mb":
+                            self.summary.phases[k] = self.summary.phases.get(k, 0.0) + v
                     try:
-                        mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **timings})
+                        mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **built.timings})
                     except OSError:
                         pass  # a log line is not worth failing a finished instance for
             with self.lock:
@@ -393,20 +393,21 @@ class Generator:
                                 failed=self.summary.failed)
                 bar.update(1)
 
-        (self.out / ".logs").mkdir(exist_ok=True)
-        if len({i.key for i in todo}) != len(todo):
-            raise ValueError("an instance is listed twice")
+        stop = lambda: bool(self.summary.stopped)  # noqa: E731
         try:
-            if workers <= 1:
-                for item in todo:
-                    task(item)
+            if executor is None or executor.name == "local":
+                executor = executor or LocalExecutor(workers, int(self.config.get("threads", 0)),
+                                                     self.config.get("memory_limit_mb"), self.out / ".logs")
+                executor.run(lambda item, worker: build_instance(
+                    self.out, self.config, item, self.split_of[item.key], self.background_for(item), worker,
+                    self.warn), todo, on_result, stop)
             else:
-                with ThreadPoolExecutor(max_workers=workers) as pool:
-                    list(pool.map(task, todo))
+                args = {"out": str(self.out), "config": self.config, "background": self.config["background"]
+                        if self.background is not None else None,
+                        "split_of": {i.key: self.split_of[i.key] for i in todo}}
+                executor.run(args, todo, on_result, stop)
         finally:
             bar.close()
-            for proc in self.workers:
-                proc.close()
         shutil.rmtree(self.out / ".partial", ignore_errors=True)
         try:
             self.write_splits_and_counts()

@@ -89,6 +89,7 @@ def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
         "render": {"width": intr.width, "height": intr.height, "samples": int(config["samples"]),
                    "denoise": config["denoise"], "max_bounces": int(config["max_bounces"]),
                    "layers": int(config["layers"]), "seed": render_seed, "rgb": True,
+                   "engine": config.get("engine", "cycles"), "device": config.get("device", "cpu"),
                    # every surface point lies within half a diagonal of the box centre
                    "clip_start": max(min(distances) - 0.6 * mesh.diagonal, 1e-4 * mesh.diagonal),
                    "clip_end": max(distances) + 0.6 * mesh.diagonal},

@@ -26,8 +26,10 @@ class RenderError(RuntimeError):
 class WorkerProcess:
     """One Blender worker. ``run(job_path, timeout)`` -> the worker's timings dict."""
 
-    def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None):
+    def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None,
+                 gpu: int | None = None):
         self.log_path = Path(log_path)
+        self.gpu = gpu
         self.threads = threads
         self.memory_limit_mb = memory_limit_mb
         self.proc: subprocess.Popen | None = None
@@ -43,6 +45,8 @@ class WorkerProcess:
 
         if self.memory_limit_mb:
             env["SHAPENETCOCO_MEMORY_MB"] = str(self.memory_limit_mb)
+        if self.gpu is not None:  # this worker sees only its own GPU
+            env["CUDA_VISIBLE_DEVICES"] = str(self.gpu)
         # own session: a timeout kills the worker's whole group; the worker exits by itself
         # when this process dies (it watches its parent)
         self.proc = subprocess.Popen([sys.executable, str(WORKER_SCRIPT)], stdin=subprocess.PIPE,

@@ -82,3 +82,10 @@ def assign_from_file(keys, mapping: dict[str, str]) -> dict[str, str]:
         if split:
             out[key] = split
     return out
+
+
+def shard_of(key: str, count: int) -> int:
+    """The shard (0 <= shard < count) of an instance: stable, independent of the split."""
+    import hashlib as _h
+
+    return int.from_bytes(_h.sha256(f"shard/{key}".encode()).digest()[:8], "big") % count

@@ -1,0 +1,166 @@
+"""Where instances are built: a local pool of Blender workers, or a Ray cluster.
+
+Both run ``generate.build_instance`` for each instance and hand every result
+back to the driver (the ``Generator``), which alone moves instances into place
+and writes the manifest. With Ray, OUT must be on a filesystem every node
+sees (NFS, Lustre, ...): builds write into ``OUT/.partial/`` and the driver
+renames them, so an instance is complete or absent as with the local pool.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable
+
+from .render import WorkerProcess
+from .sources.items import MeshItem
+
+OnResult = Callable[[MeshItem, object, BaseException | None], None]
+
+
+class LocalExecutor:
+    """``workers`` threads, each driving its own long-lived Blender process."""
+
+    name = "local"
+
+    def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
+                 gpus: list[int] | None = None):
+        self.workers, self.threads, self.memory_limit_mb = workers, threads, memory_limit_mb
+        self.log_dir, self.gpus = Path(log_dir), gpus or []
+        self.local = threading.local()
+        self.procs: list[WorkerProcess] = []
+        self.lock = threading.Lock()
+
+    def worker(self) -> WorkerProcess:
+        proc = getattr(self.local, "proc", None)
+        if proc is None:
+            with self.lock:
+                index = len(self.procs)
+                gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
+                proc = WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
+                                     memory_limit_mb=self.memory_limit_mb, gpu=gpu)
+                self.procs.append(proc)
+            self.local.proc = proc
+        return proc
+
+    def run(self, build: Callable, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool]) -> None:
+        def task(item: MeshItem) -> None:
+            if stop():
+                return
+            try:
+                built = build(item, self.worker())
+            except Exception as exc:  # every failure goes back to the driver
+                on_result(item, None, exc)
+            else:
+                on_result(item, built, None)
+
+        try:
+            if self.workers <= 1:
+                for item in items:
+                    task(item)
+            else:
+                with ThreadPoolExecutor(max_workers=self.workers) as pool:
+                    list(pool.map(task, items))
+        finally:
+            for proc in self.procs:
+                proc.close()
+
+
+class RayExecutor:
+    """One Ray actor per worker slot, each holding a Blender process; tasks lost with a node
+    or a killed actor are retried (``max_task_retries``) on a restarted actor."""
+
+    name = "ray"
+
+    def __init__(self, address: str | None, workers: int | None, threads: int, memory_limit_mb: int | None,
+                 gpus_per_task: float = 0.0, retries: int = 3):
+        self.address, self.workers, self.threads = address, workers, threads
+        self.memory_limit_mb, self.gpus_per_task, self.retries = memory_limit_mb, gpus_per_task, retries
+
+    def run(self, build_args: dict, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool]) -> None:
+        import ray
+
+        started_here = not ray.is_initialized()
+        if started_here:
+            ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
+                     ignore_reinit_error=True)
+        try:
+            slots = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1) // max(self.threads, 1)))
+            actor_cls = ray.remote(max_restarts=-1, max_task_retries=self.retries)(BuildActor)
+            actors = [actor_cls.options(num_cpus=self.threads, num_gpus=self.gpus_per_task).remote(
+                build_args, self.threads, self.memory_limit_mb) for _ in range(min(slots, max(len(items), 1)))]
+            pending: dict = {}
+            queue = list(items)
+            free = list(actors)
+            while queue or pending:
+                while queue and free and not stop():
+                    actor = free.pop()
+                    item = queue.pop(0)
+                    pending[actor.build.remote(item)] = (item, actor)
+                if not pending:
+                    break
+                done, _ = ray.wait(list(pending), num_returns=1)
+                item, actor = pending.pop(done[0])
+                free.append(actor)
+                try:
+                    built, error = ray.get(done[0])
+                except Exception as exc:  # the actor died more times than it may be retried
+                    on_result(item, None, exc)
+                    continue
+                if error is not None:
+                    from .generate import RemoteError
+
+                    on_result(item, None, RemoteError(error))
+                else:
+                    on_result(item, built, None)
+            for actor in actors:
+                ray.kill(actor)
+        finally:
+            if started_here:
+                ray.shutdown()
+
+
+class BuildActor:
+    """Lives in a Ray worker process; owns one Blender process for all its instances."""
+
+    def __init__(self, build_args: dict, threads: int, memory_limit_mb: int | None):
+        import os
+
+        from .sources.backgrounds import open_source
+
+        self.args = build_args
+        desc = build_args["background"]
+        if desc is None:
+            self.background = None
+        elif "per_category" in desc:
+            self.background = {name: open_source(d) for name, d in desc["per_category"].items()}
+        else:
+            self.background = open_source(desc)
+        log = Path(build_args["out"]) / ".logs" / f"ray-worker-{os.getpid()}.log"
+        gpu_ids = _ray_gpu_ids()
+        self.proc = WorkerProcess(log, threads=threads, memory_limit_mb=memory_limit_mb,
+                                  gpu=gpu_ids[0] if gpu_ids else None)
+
+    def build(self, item: MeshItem):
+        from .generate import build_instance
+
+        background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
+        try:
+            built = build_instance(Path(self.args["out"]), self.args["config"], item,
+                                   self.args["split_of"][item.key], background, self.proc)
+        except Exception as exc:  # reported to the driver, which records the failure
+            from .generate import failure_reason
+
+            return None, failure_reason(exc)
+        return built, None
+
+
+def _ray_gpu_ids() -> list[int]:
+    try:
+        import ray
+
+        return [int(g) for g in ray.get_gpu_ids()]
+    except Exception:
+        return []

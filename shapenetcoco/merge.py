@@ -1,0 +1,87 @@
+"""``shapenetcoco merge OUT SHARD...``: join finished shards (``generate --shard I/N``) into one
+dataset whose manifest, splits and dataset.json are those a single run would have written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import click
+
+from .io import manifest as mf
+from .splits import SPLITS
+
+
+class MergeError(ValueError):
+    pass
+
+
+def read_shard(path: Path) -> tuple[dict, list[dict]]:
+    meta_path = path / "dataset.json"
+    if not meta_path.is_file():
+        raise MergeError(f"{path} is not a dataset (no dataset.json)")
+    if (path / ".partial").exists() and any((path / ".partial").iterdir()):
+        raise MergeError(f"{path} is unfinished (.partial/ is not empty): finish it with the same generate command")
+    failures = path / "failures.jsonl"
+    if failures.exists() and failures.read_text().strip():
+        raise MergeError(f"{path} has failed instances ({failures}); fix them or re-run before merging")
+    return json.loads(meta_path.read_text()), mf.read_lines(path / "manifest.jsonl")
+
+
+def merge(out: Path, shards: list[Path], move: bool = False) -> int:
+    """Copy (or move) every instance of ``shards`` into ``out``; returns the instance count."""
+    metas, records = [], {}
+    for shard in shards:
+        meta, lines = read_shard(shard)
+        metas.append(meta)
+        for record in lines:
+            key = f"{record['synset']}/{record['model_id']}"
+            if key in records:
+                raise MergeError(f"{key} is in two shards ({records[key][0]} and {shard})")
+            records[key] = (shard, record)
+    config = metas[0]["config"]
+    for shard, meta in zip(shards, metas):
+        if meta["config"] != config:
+            changed = sorted(k for k in set(meta["config"]) | set(config) if meta["config"].get(k) != config.get(k))
+            raise MergeError(f"{shard} was made with other settings than {shards[0]} ({', '.join(changed)})")
+    if out.exists() and any(out.iterdir()):
+        raise MergeError(f"{out} is not empty: merge into a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    transfer = shutil.move if move else shutil.copy2
+    for key, (shard, record) in sorted(records.items()):
+        for rel, info in record["files"].items():
+            src, dst = shard / rel, out / rel
+            if not src.is_file() or src.stat().st_size != info["bytes"]:
+                raise MergeError(f"{src} is missing or its size differs from {shard}'s manifest")
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            transfer(str(src), str(dst))
+    ordered = [r for _, (_, r) in sorted(records.items())]
+    mf.write_atomic(out / "manifest.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
+    (out / "splits").mkdir(exist_ok=True)
+    per_split = {s: sorted(k for k, (_, r) in records.items() if r["split"] == s) for s in SPLITS}
+    for split, keys in per_split.items():
+        mf.write_atomic(out / "splits" / f"{split}.txt", "".join(k + "\n" for k in keys))
+    counts = {"instances": len(ordered), "views": sum(r["views"] for r in ordered),
+              "per_split": {s: len(k) for s, k in per_split.items()}, "per_category": {}}
+    for r in ordered:
+        counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
+    record = dict(metas[0], counts=counts)  # shard configs hold no runtime keys (the shard included)
+    mf.write_atomic(out / "dataset.json", json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return len(ordered)
+
+
+@click.command("merge")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--move", is_flag=True, help="Move the files instead of copying them (same filesystem).")
+def command(out, shards, move):
+    """Merge finished shard datasets (generate --shard I/N) into OUT."""
+    try:
+        n = merge(out, [Path(s) for s in shards], move=move)
+    except MergeError as exc:
+        click.echo(f"shapenetcoco merge: error: {exc}", err=True)
+        sys.exit(2)
+    click.echo(f"merged {n} instances from {len(shards)} shards into {out}; check it with: "
+               f"shapenetcoco verify {out}", err=True)

@@ -1,0 +1,119 @@
+"""Scale-out: shards that merge into exactly one run, the Ray executor against the local
+pool, a Ray task killed mid-instance, and worker memory over many instances."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import SMALL, instances, run_cli
+from shapenetcoco.verify import verify
+
+ARGS = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "41", *SMALL]
+
+
+@pytest.fixture(scope="module")
+def single(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("scale") / "single"
+    run_cli("generate", out, *ARGS, check=0)
+    return out
+
+
+def same_dataset(a: Path, b: Path) -> None:
+    for name in ("manifest.jsonl", "dataset.json", "splits/train.txt", "splits/val.txt", "splits/test.txt"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_shards_merge_into_one_run(single, tmp_path):
+    shards = [tmp_path / f"shard{i}" for i in range(3)]
+    sizes = []
+    for i, shard in enumerate(shards):
+        run_cli("generate", shard, *ARGS, "--shard", f"{i}/3", check=0)
+        sizes.append(len(instances(shard)))
+    assert sum(sizes) == 4 and max(sizes) < 4
+    merged = tmp_path / "merged"
+    run_cli("merge", merged, *shards, check=0)
+    same_dataset(merged, single)
+    assert verify(merged, progress=False).ok
+    again = run_cli("merge", merged, *shards)
+    assert again.returncode == 2 and "not empty" in again.stderr
+    clash = run_cli("merge", tmp_path / "clash", shards[0], shards[0])
+    assert clash.returncode == 2 and "two shards" in clash.stderr
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    ray = pytest.importorskip("ray", reason="the [ray] extra is installed by .ci/run")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def ray_generate(out: Path, extra=()):
+    """generate --executor ray inside this process (it joins the fixture's local cluster)."""
+    from click.testing import CliRunner
+
+    from shapenetcoco.cli import main
+
+    return CliRunner().invoke(main, ["generate", str(out), *ARGS, "--executor", "ray", "--workers", "2", *extra])
+
+
+def test_ray_executor_matches_local(single, tmp_path, ray_cluster):
+    out = tmp_path / "ray"
+    result = ray_generate(out)
+    assert result.exit_code == 0, result.output
+    same_dataset(out, single)
+
+
+def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
+    out = tmp_path / "ray_killed"
+    killed = []
+
+    def killer():  # SIGKILL the first Ray actor process that starts a Blender worker
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            for entry in os.listdir("/proc"):
+                if not entry.isdigit():
+                    continue
+                try:
+                    cmd = Path(f"/proc/{entry}/cmdline").read_bytes()
+                    stat = Path(f"/proc/{entry}/stat").read_text()
+                except OSError:
+                    continue
+                if b"blender_scripts/worker.py" in cmd:
+                    parent = int(stat.rsplit(")", 1)[1].split()[1])
+                    if parent != os.getpid():
+                        time.sleep(0.3)
+                        try:
+                            os.kill(parent, signal.SIGKILL)  # the actor dies with its task
+                            killed.append(parent)
+                        except ProcessLookupError:
+                            continue
+                        return
+            time.sleep(0.02)
+
+    thread = threading.Thread(target=killer)
+    thread.start()
+    result = ray_generate(out)
+    thread.join()
+    assert killed, "no Ray actor was killed"
+    assert result.exit_code == 0, result.output
+    same_dataset(out, single)
+    assert verify(out, progress=False).ok
+
+
+def test_worker_memory_is_flat_over_many_instances(tmp_path):
+    """One Blender worker renders 50 small instances in a row; its resident memory after the
+    10th and the 50th instance differ by less than 60 MB (README, "Scale")."""
+    out = tmp_path / "many"
+    run_cli("generate", out, "--limit", "17", "--views", "1", "--seed", "3", *SMALL, check=0)
+    rss = [json.loads(l)["rss_mb"] for l in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
+    assert len(rss) == 51
+    growth = max(rss[10:]) - rss[10]
+    assert growth < 60, rss
