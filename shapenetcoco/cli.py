@@ -96,11 +96,12 @@ def main() -> None:
               help="Local process pool, or a Ray cluster (OUT on a filesystem every node sees).")
 @click.option("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: start a local one).")
 @click.option("--shard", help="I/N: only the I-th of N stable, disjoint parts of the instances (0 <= I < N).")
+@click.option("--threads", type=int, help="Cycles threads per worker (default: cores / workers).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
              coco_annotations, split_text, split_file, workers, seed, timeout, half, memory_limit,
-             device, gpus, engine, executor, ray_address, shard, no_progress):
+             device, gpus, engine, executor, ray_address, shard, threads, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .generate import DatasetBusy, DatasetMismatch, Generator
 
@@ -113,6 +114,10 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             if memory_limit < 256:
                 raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
             config["memory_limit_mb"] = memory_limit
+        if threads is not None:
+            if not 1 <= threads <= 1024:
+                raise ArgError("--threads", f"must be between 1 and 1024, got {threads}")
+            config["threads"] = threads
         gpu_list = parse_gpus(gpus)
         if device != "cpu":
             check_device(device)
