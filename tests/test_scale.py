@@ -117,3 +117,14 @@ def test_worker_memory_is_flat_over_many_instances(tmp_path):
     assert len(rss) == 51
     growth = max(rss[10:]) - rss[10]
     assert growth < 60, rss
+
+
+def test_eevee_rgb_with_cycles_maps(tmp_path):
+    """--engine eevee renders the RGB (recorded in dataset.json); the maps still come from
+    Cycles' peeling, and the dataset verifies (Color_00 equals the background away from the object)."""
+    out = tmp_path / "eevee"
+    run_cli("generate", out, "--limit", "1", "--categories", "cars", "--views", "1", "--engine", "eevee",
+            "--seed", "2", *SMALL, check=0)
+    assert json.loads((out / "dataset.json").read_text())["config"]["engine"] == "eevee"
+    report = verify(out, progress=False)
+    assert report.ok, [f"{p.path}: {p.message}" for p in report.all_problems()]
