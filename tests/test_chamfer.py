@@ -54,6 +54,7 @@ def test_cli_on_dataset(procedural_dataset, tmp_path):
     assert float(shifted.stdout.split()[3]) == pytest.approx(100 * expect, rel=1e-5)
     view = run_cli("chamfer", folder / "frame_00000000_NOXRayTL_00.png", folder / "frame_00000000_Layers.exr",
                    "--max-points", "100", check=0)
-    assert "(100 vs 100 points)" in view.stdout
+    n_png = min(100, len(points_from(folder / "frame_00000000_NOXRayTL_00.png")))
+    assert f"({n_png} vs 100 points)" in view.stdout
     missing = run_cli("chamfer", tmp_path / "nothing.ply", folder)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
