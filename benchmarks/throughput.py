@@ -77,12 +77,15 @@ def main() -> None:
     print("\nseconds per view by phase (median over instances), 1 worker, default threads:")
     for k, v in auto1["phases_s_per_view"].items():
         print(f"  {k:10s} {v:.3f}")
-    per_core = one["views_per_s"]
+    # per-core rate: the best whole-machine rate over this machine's cores (a "1 thread" worker
+    # still keeps more than one core busy, so its own rate would overstate a core)
+    best = max(results, key=lambda r: r["views_per_s"])
+    per_core = best["views_per_s"] / (os.cpu_count() or 1)
     cores = args.nodes * args.cores_per_node
     hours = FULL_VIEWS / (per_core * cores) / 3600
-    print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core on {args.nodes} nodes x "
-          f"{args.cores_per_node} cores = {hours:.1f} h ({hours / 24:.1f} days) at {args.width}x{args.height}, "
-          f"{args.views}-view instances' per-view cost")
+    print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core (best here: {best['workers']} "
+          f"worker(s), threads {best['threads'] or 'cores/workers'}) on {args.nodes} nodes x "
+          f"{args.cores_per_node} cores = {hours:.1f} h ({hours / 24:.2f} days) at {args.width}x{args.height}")
     if args.json:
         args.json.write_text(json.dumps({"runs": results, "projection_hours": hours}, indent=1))
 
