@@ -74,10 +74,12 @@ def command() -> None:
               help="The paper's 0.7 BCE mask + 0.3 masked L2, or the plain L2.")
 @click.option("--source", type=click.Choice(["exr", "png"]), default="exr", show_default=True,
               help="Targets from Layers.exr floats or the 8-bit PNGs.")
+@click.option("--limit", type=int, help="At most N training instances.")
+@click.option("--save-every", type=int, default=1, show_default=True, help="Epochs between checkpoints.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train(data, out, category, mode, views, variable, size, epochs, batch_size, lr, seed, width_mult, loss,
-          source, device, no_progress):
+          source, limit, save_every, device, no_progress):
     """Train on DATA's train split (validation loss on its val split), resumable."""
     _need_torch("train")
     from .data import list_instances, load_view
@@ -102,8 +104,8 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
         batch_size = 2 if mode == "single" else 1
     cfg = TrainConfig(data=str(data), out=str(out), category=category, mode=mode, views=views,
                       variable=variable, width_px=wh[0], height_px=wh[1], epochs=epochs, batch_size=batch_size,
-                      lr=lr, seed=seed, width=width_mult, loss=loss, source=source, device=device,
-                      progress=not no_progress)
+                      lr=lr, seed=seed, width=width_mult, loss=loss, source=source, limit=limit, device=device,
+                      progress=not no_progress, save_every=save_every)
     try:
         ckpt = run_train(cfg, echo=click.echo)
     except ConfigError as exc:

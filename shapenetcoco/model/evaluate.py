@@ -18,10 +18,13 @@ seeded) and the 2-way Chamfer distance x100 is averaged over instances. The
 row "ground truth, k views" is the union of the true maps of the first k
 views against the same reference: what a perfect per-view prediction scores.
 
-Camera: for every view, the normalised DLT (RANSAC, 2 px) on the predicted
-layer-00 NOCS map (the single-view prediction, or the multi-view prediction
-with the most views) at the network's resolution, decomposed into K, R, C in
-NOCS space and compared with the recorded camera.
+Camera: for every view, the normalised DLT on the predicted layer-00 NOCS map
+(the single-view prediction, or the multi-view prediction with the most views)
+at the network's resolution, decomposed into K, R, C in NOCS space and
+compared with the recorded camera (centre error in bounding-box diagonals,
+rotation error, relative focal error, reprojection RMS); and the pose with the
+true K (DLT on normalised pixels, refined on the reprojection error), which
+noisy NOCS points leave far better conditioned than the 11-parameter camera.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from .train import load_checkpoint, model_from_checkpoint, pick_device
 THRESHOLD = 0.7
 COUNTS = (1, 2, 3, 5)
 L2_BACKGROUND = 0.25
+ROBUST = False
 
 
 @torch.no_grad()
@@ -91,15 +95,18 @@ def chamfer_x100(pred: np.ndarray, ref: np.ndarray, max_points: int, seed: int) 
 
 def camera_errors(pred_nocs: np.ndarray, mask: np.ndarray, K, world_to_camera, nocs, seed=0) -> dict | None:
     """DLT camera of one view against the recorded one; None if too few pixels."""
-    est = dlt.camera_from_map(pred_nocs, mask, robust=True, seed=seed)
+    K = np.asarray(K, dtype=np.float64)
+    est = dlt.camera_from_map(pred_nocs, mask, K=K, robust=ROBUST, seed=seed)
     if est is None:
         return None
     _, R, C = dlt.true_nocs_camera(K, world_to_camera, nocs[:3], float(nocs[3]))
-    K = np.asarray(K, dtype=np.float64)
     return {"centre_error": float(np.linalg.norm(est["C"] - C)),
             "rotation_error_deg": dlt.rotation_error_deg(est["R"], R),
             "focal_error_rel": float(abs(est["K"][0, 0] / K[0, 0] - 1.0)),
-            "rms_px": est["rms_px"], "inlier_fraction": est["inliers"] / est["pixels"]}
+            "rms_px": est["rms_px"], "inlier_fraction": est["inliers"] / est["pixels"], "front": est["front"],
+            "centre_error_known_K": float(np.linalg.norm(est["C_known_K"] - C)),
+            "rotation_error_deg_known_K": dlt.rotation_error_deg(est["R_known_K"], R),
+            "rms_px_known_K": est["rms_px_known_K"]}
 
 
 def _summary(records: list[dict]) -> dict:
@@ -135,7 +142,7 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
              "size": [cfg["width_px"], cfg["height_px"]], "views_trained": cfg["views"],
              "variable": cfg["variable"], "per_instance": [], "cameras": []}
             for p, cfg, _, ep in loaded]
-    gt_row = {"per_instance": []}
+    gt_row = {"per_instance": [], "cameras": []}
     it = instances
     if progress:
         from tqdm import tqdm
@@ -147,10 +154,18 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
         ref = ch.prune(gt_points(inst.folder, views), max_points, seed)
         gt_row["per_instance"].append({"instance": inst.key, **{
             str(k): chamfer_x100(gt_points(inst.folder, views[:k]), ref, max_points, seed + 1) for k in ks}})
-        for row, (_, cfg, model, _) in zip(rows, loaded):
+        for r, (_, cfg, model, _) in enumerate(loaded):
+            row = rows[r]
             size = (cfg["width_px"], cfg["height_px"])
             items = [load_view(inst.folder, v, size, cfg["source"]) for v in views]
             rgb = np.stack([it_["rgb"] for it_ in items])
+            if r == 0:      # the DLT on the true maps at the (first) network's resolution
+                for item in items:
+                    t = item["target"]
+                    err = camera_errors(t[NOCS_00], t[MASK_00] > 0.5, item["K"], item["world_to_camera"],
+                                        item["nocs"], seed=seed + n)
+                    if err is not None:
+                        gt_row["cameras"].append(err)
             res = {"instance": inst.key}
             if cfg["mode"] == "single":
                 pred = predict_views(model, "single", rgb, dev)
@@ -183,7 +198,8 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
         result["models"].append(row)
     gper = gt_row["per_instance"]
     result["ground_truth"] = {"chamfer_x100": {str(k): _mean([r[str(k)] for r in gper if str(k) in r])
-                                               for k in counts}, "per_instance": gper}
+                                               for k in counts}, "per_instance": gper,
+                              "camera": _summary(gt_row["cameras"])}
     return result
 
 
@@ -223,17 +239,22 @@ def format_table(result: dict) -> str:
     lines.append("")
     lines.append(f"Camera by DLT from the predicted layer-00 NOCS maps (mask > {result['threshold']}), "
                  "medians over views:")
-    lines.append(f"{'model':<{w}}{'views':>7}{'centre err':>12}{'rotation':>10}{'focal':>9}{'reproj':>9}")
-    for label, row in zip(labels, result["models"]):
+    lines.append(f"{'':<{w}}{'':>7}{'--- DLT (K estimated) ---':>40}{'--- pose with true K ---':>34}")
+    lines.append(f"{'model':<{w}}{'views':>7}{'centre':>10}{'rotation':>10}{'focal':>9}{'reproj':>11}"
+                 f"{'centre':>10}{'rotation':>10}{'reproj':>11}")
+    cam_rows = list(zip(labels, result["models"])) + [("ground-truth maps", result["ground_truth"])]
+    for label, row in cam_rows:
         c = row["camera"]
         if not c["views"]:
             lines.append(f"{label:<{w}}{0:>7}")
             continue
-        lines.append(f"{label:<{w}}{c['views']:>7}{c['median_centre_error']:>12.4f}"
+        lines.append(f"{label:<{w}}{c['views']:>7}{c['median_centre_error']:>10.4f}"
                      f"{c['median_rotation_error_deg']:>9.2f}d{100 * c['median_focal_error_rel']:>8.1f}%"
-                     f"{c['median_rms_px']:>7.2f}px")
-    lines.append("(centre error in NOCS units = bounding-box diagonals; the camera is 2 diagonals away "
-                 "in the plain preset)")
+                     f"{c['median_rms_px']:>9.2f}px"
+                     f"{c['median_centre_error_known_K']:>10.4f}{c['median_rotation_error_deg_known_K']:>9.2f}d"
+                     f"{c['median_rms_px_known_K']:>9.2f}px")
+    lines.append("(centre error in NOCS units = bounding-box diagonals; rotation in degrees; focal: relative "
+                 "error of fx)")
     return "\n".join(lines)
 
 

@@ -89,7 +89,7 @@ def predict_folder(checkpoint: str | Path, images: str | Path, out: str | Path, 
         pts, cols = readout(p, threshold, cfg["loss"], colours=im)
         all_pts.append(pts)
         all_cols.append(cols)
-        cam = dlt.camera_from_map(p[NOCS_00], fg00, robust=True)
+        cam = dlt.camera_from_map(p[NOCS_00], fg00)
         cameras.append({"image": path.name, **({"K": cam["K"].tolist(), "R": cam["R"].tolist(),
                                                 "centre": cam["C"].tolist(), "P": cam["P"].tolist(),
                                                 "rms_px": cam["rms_px"], "inliers": cam["inliers"],

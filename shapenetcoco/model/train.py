@@ -1,7 +1,8 @@
 """Training: Adam (lr 1e-4), the combined mask + L2 loss, checkpoints and resume.
 
 A run folder holds ``last.pt`` (model, optimizer, config, epochs done and the
-loss history; written to a temporary file and renamed after every epoch) and
+loss history; written to a temporary file and renamed after every epoch, or
+every ``save_every`` epochs and after the last) and
 ``log.jsonl`` (one line per epoch: mean training loss and its parts,
 validation loss where the data has a val split, seconds). Running the same
 command again resumes after the last finished epoch (a larger ``epochs``
@@ -28,7 +29,7 @@ from .data import MultiViewDataset, ViewCountBatchSampler, ViewDataset, list_ins
 CHECKPOINT = "last.pt"
 LOG = "log.jsonl"
 # settings that may change when a run is resumed
-RESUMABLE = ("epochs", "device", "progress", "out", "data", "cache")
+RESUMABLE = ("epochs", "device", "progress", "out", "data", "cache", "save_every")
 
 
 class ConfigError(ValueError):
@@ -52,9 +53,11 @@ class TrainConfig:
     width: float = 1.0            # channel multiplier of SegNet (0.25: a small CPU model)
     loss: str = "mask-l2"         # mask-l2 | l2
     source: str = "exr"           # exr | png
+    limit: int | None = None      # at most N training instances (quick runs, over-fitting)
     device: str = "auto"
     progress: bool = True
     cache: bool = True
+    save_every: int = 1           # epochs between checkpoints (and always after the last)
 
     def check(self) -> None:
         if self.mode not in ("single", "multi"):
@@ -63,6 +66,10 @@ class TrainConfig:
             raise ConfigError(f"--loss: must be one of {', '.join(losses.LOSSES)}, got {self.loss!r}")
         if self.source not in ("exr", "png"):
             raise ConfigError(f"--source: must be exr or png, got {self.source!r}")
+        if self.limit is not None and self.limit < 1:
+            raise ConfigError("--limit: must be >= 1")
+        if self.save_every < 1:
+            raise ConfigError("--save-every: must be >= 1")
         for name in ("views", "width_px", "height_px", "epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_px', '').replace('_', '-')}: must be >= 1")
@@ -189,7 +196,8 @@ def train(cfg: TrainConfig, echo=print) -> dict:
     if start >= cfg.epochs:
         echo(f"already trained for {start} epochs (asked {cfg.epochs})")
         return {"config": asdict(cfg), "epoch": start, "model": model.state_dict(), "history": history}
-    loader = make_loader(cfg, "train", shuffle=True)
+    train_instances = list_instances(cfg.data, "train", cfg.category)[:cfg.limit]
+    loader = make_loader(cfg, "train", shuffle=True, instances=train_instances)
     val = make_loader(cfg, "val", shuffle=False)
     loss_fn = losses.get(cfg.loss)
     echo(f"training {cfg.mode}-view SegNet (width x{cfg.width}, {nets.count_parameters(model):,} parameters) "
@@ -216,7 +224,8 @@ def train(cfg: TrainConfig, echo=print) -> dict:
         ckpt = {"config": asdict(cfg), "epoch": epoch + 1, "model": model.state_dict(),
                 "optimizer": opt.state_dict(), "history": history,
                 "versions": {"torch": torch.__version__}}
-        save_atomic(ckpt, ckpt_path)
+        if (epoch + 1) % cfg.save_every == 0 or epoch + 1 == cfg.epochs:
+            save_atomic(ckpt, ckpt_path)
         with open(out / LOG, "a") as f:
             f.write(json.dumps(record) + "\n")
             f.flush()
