@@ -411,7 +411,7 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
             P = geometry.dlt(pixels[pick], points[pick])
             rms = geometry.reprojection_rms(P, pixels[pick], points[pick])
-            _, _, c = geometry.decompose(P)
+            _, _, _, c = geometry.decompose(P)
             true_c = cameras.invert_rigid(v["w2c"])[:3, 3]
             dlt_rms.append(rms)
             centre_err.append(float(np.linalg.norm(c - true_c) / v["diag"]))
