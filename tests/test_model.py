@@ -65,6 +65,21 @@ def test_permutation_equivariance(train_mode):
         assert (net(y)[:, 1:] - net(x)[:, 1:]).abs().max() > 1e-3
 
 
+def test_set_norm_is_batchnorm_of_one_set():
+    """The multi-view net normalises each set by its own statistics: equal to BatchNorm in
+    training mode with one set per batch, and independent of the other sets in a batch."""
+    torch.manual_seed(0)
+    bn = nets.MultiViewSegNet(width=0.125, set_norm=False).train()
+    sn = nets.MultiViewSegNet(width=0.125).eval()
+    sn.load_state_dict(bn.state_dict())
+    x = torch.rand(1, 5, 3, 24, 32)
+    with torch.no_grad():
+        assert torch.allclose(bn(x), sn(x), atol=1e-5)
+        sets = torch.rand(3, 4, 3, 24, 32)
+        alone = torch.cat([sn(sets[i:i + 1]) for i in range(3)])
+        assert torch.allclose(sn(sets), alone, atol=1e-6)
+
+
 def test_any_number_of_views():
     torch.manual_seed(0)
     net = nets.MultiViewSegNet(width=0.125).eval()

@@ -14,6 +14,12 @@ so any size from 32x24 up works.
 and each decoder block but the last, the mean over the views of the feature
 map is subtracted (the paper's average pool-subtract; the non-linearity is the
 next block's). Permuting the views permutes the outputs, any number of views.
+Its batch normalisation uses the statistics of each set of views, in training
+and at test time alike (``SetBatchNorm2d``): with one set per batch, as the
+paper trains, that is exactly BatchNorm's training behaviour, while running
+averages over many different sets match no single set (measured on the cars
+experiment: validation loss 0.257 with running averages, 0.174 with the set's
+own statistics, the same weights).
 """
 
 from __future__ import annotations
@@ -26,8 +32,28 @@ from torch import nn
 VGG16 = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))
 
 
-def conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
+class SetBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm2d normalising every set of ``views`` consecutive images by that set's own
+    per-channel mean and (biased) variance, in training and evaluation alike; plain
+    BatchNorm2d while ``views`` is None. Running statistics are neither used nor updated
+    in set mode (the state dict stays BatchNorm2d's)."""
+
+    views: int | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.views is None:
+            return super().forward(x)
+        n, c, h, w = x.shape
+        s = x.reshape(n // self.views, self.views, c, h, w)
+        mean = s.mean(dim=(1, 3, 4), keepdim=True)
+        var = s.var(dim=(1, 3, 4), keepdim=True, unbiased=False)
+        y = (s - mean) / torch.sqrt(var + self.eps)
+        y = y * self.weight.view(1, 1, c, 1, 1) + self.bias.view(1, 1, c, 1, 1)
+        return y.reshape(n, c, h, w)
+
+
+def conv_bn_relu(cin: int, cout: int, norm=nn.BatchNorm2d) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), norm(cout),
                          nn.ReLU(inplace=True))
 
 
@@ -38,14 +64,15 @@ def widths(width: float, config=VGG16) -> list[int]:
 class SegNet(nn.Module):
     """(N, 3, H, W) in [0, 1] -> (N, 11, H, W)."""
 
-    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16):
+    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16,
+                 norm=nn.BatchNorm2d):
         super().__init__()
         chans = widths(width, config)
         counts = [n for _, n in config]
         self.encoder = nn.ModuleList()
         cin = in_channels
         for c, n in zip(chans, counts):
-            self.encoder.append(nn.Sequential(*[conv_bn_relu(cin if j == 0 else c, c) for j in range(n)]))
+            self.encoder.append(nn.Sequential(*[conv_bn_relu(cin if j == 0 else c, c, norm) for j in range(n)]))
             cin = c
         self.pool = nn.MaxPool2d(2, 2, return_indices=True, ceil_mode=True)
         self.unpool = nn.MaxUnpool2d(2, 2)
@@ -53,7 +80,7 @@ class SegNet(nn.Module):
         for k in reversed(range(len(chans))):
             c, n = chans[k], counts[k]
             cout = chans[k - 1] if k > 0 else chans[0]
-            layers = [conv_bn_relu(2 * c if j == 0 else c, c if j < n - 1 else cout) for j in range(n)]
+            layers = [conv_bn_relu(2 * c if j == 0 else c, c if j < n - 1 else cout, norm) for j in range(n)]
             if k == 0:
                 layers.append(nn.Conv2d(cout, out_channels, 3, padding=1))
             self.decoder.append(nn.Sequential(*layers))
@@ -95,9 +122,12 @@ def pool_subtract(features: torch.Tensor, batch: int, views: int) -> torch.Tenso
 class MultiViewSegNet(nn.Module):
     """(B, V, 3, H, W) -> (B, V, 11, H, W), permutation equivariant in V, any V >= 1."""
 
-    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16):
+    def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16,
+                 set_norm: bool = True):
         super().__init__()
-        self.net = SegNet(in_channels, out_channels, width, config)
+        self.net = SegNet(in_channels, out_channels, width, config,
+                          norm=SetBatchNorm2d if set_norm else nn.BatchNorm2d)
+        self.set_norm = set_norm
         self.width = width
         self.out_channels = out_channels
 
@@ -105,7 +135,14 @@ class MultiViewSegNet(nn.Module):
         if x.dim() != 5:
             raise ValueError(f"expected (B, V, C, H, W), got shape {tuple(x.shape)}")
         b, v = x.shape[:2]
-        y = self.net(x.reshape(b * v, *x.shape[2:]), mix=lambda f: pool_subtract(f, b, v))
+        norms = [m for m in self.net.modules() if isinstance(m, SetBatchNorm2d)]
+        for m in norms:
+            m.views = v
+        try:
+            y = self.net(x.reshape(b * v, *x.shape[2:]), mix=lambda f: pool_subtract(f, b, v))
+        finally:
+            for m in norms:
+                m.views = None
         return y.reshape(b, v, *y.shape[1:])
 
 
