@@ -117,7 +117,8 @@ def test_bad_textures_dropped_with_warnings(hostile):
 
 
 def test_huge_mesh_is_bounded_by_timeout(tmp_path):
-    """A 3-million-face mesh: the Blender phase is cut by --timeout; the other instance is made."""
+    """A 3-million-face mesh: its Blender phase (start, import of a ~150 MB OBJ, BVH, render)
+    cannot fit in --timeout 1, so it fails as timed out and the worker is killed; the run ends."""
     folder = tmp_path / "meshes"
     folder.mkdir()
     big = trimesh.creation.icosphere(subdivisions=7)  # 327,680 faces, repeated below
@@ -125,16 +126,16 @@ def test_huge_mesh_is_bounded_by_timeout(tmp_path):
     verts = np.concatenate([big.vertices * (1 + 0.01 * i) for i in range(n)])
     faces = np.concatenate([big.faces + i * len(big.vertices) for i in range(n)])
     trimesh.Trimesh(verts, faces, process=False).export(str(folder / "huge.ply"))
-    write_obj(folder / "small.obj", CUBE.vertices, CUBE.faces)
     out = tmp_path / "out"
     start = time.time()
     result = run_cli("generate", out, "--meshes", folder, "--category", "chairs", "--views", "1",
-                     "--timeout", "4", "--memory-limit", "4000", *SMALL)
+                     "--timeout", "1", "--memory-limit", "4000", *SMALL)
     assert result.returncode == 1, result.stderr
-    assert {r["model_id"] for r in instances(out)} == {"small"}
+    assert not instances(out)
     reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["reason"]
-    assert "timed out" in reason or "crashed" in reason, reason
+    assert "timed out" in reason and "--timeout" in reason, reason
     assert time.time() - start < 240
+    assert not (out / ".partial").exists()
 
 
 def test_hostile_photos_skipped_and_recorded(tmp_path):
