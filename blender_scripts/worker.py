@@ -14,9 +14,9 @@ random is decided there, so a job file fully determines its outputs.
 Outputs, all in the job's ``raw_dir`` (uncompressed EXR, read back by
 ``shapenetcoco/render.py`` and turned into the dataset files):
 
-- ``rgb_XXXX.exr``: shaded Cycles render, RGBA float, premultiplied linear
+- ``rgb_<4-digit view>.exr``: shaded Cycles render, RGBA float, premultiplied linear
   (film transparent), one per view.
-- ``peel_XXXX.exr``: multilayer EXR of the depth-peeling AOVs: ``hits``,
+- ``peel_<4-digit view>.exr``: multilayer EXR of the depth-peeling AOVs: ``hits``,
   ``nocs_k`` / ``depth_k`` for the first ``layers`` hits, ``nocs_last``,
   ``depth_last``, ``albedo_last`` (the last hit along each pixel's ray,
   whatever the number of hits).

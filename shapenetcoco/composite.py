@@ -1,7 +1,7 @@
 """Turn a worker's raw renders into the per-view files of the data contract.
 
-Inputs per view (``raw_dir``): ``rgb_XXXX.exr`` (premultiplied linear RGBA) and
-``peel_XXXX.exr`` (AOVs, see ``blender_scripts/worker.py``). Outputs (README
+Inputs per view (``raw_dir``): ``rgb_<4-digit view>.exr`` (premultiplied linear RGBA) and
+``peel_<4-digit view>.exr`` (AOVs, see ``blender_scripts/worker.py``). Outputs (README
 "Data format"): Color_00/Color_01/NOXRayTL_00/NOXRayTL_01 PNGs, Layers.exr and
 CameraPose.json.
 """

@@ -1,6 +1,6 @@
 """Find and read instances and datasets for previews; every failure names its file.
 
-An instance folder holds ``frame_XXXXXXXX_{Color_00,Color_01,NOXRayTL_00,NOXRayTL_01}.png``,
+An instance folder holds ``frame_<8-digit view>_{Color_00,Color_01,NOXRayTL_00,NOXRayTL_01}.png``,
 ``_Layers.exr`` and ``_CameraPose.json`` per view; a dataset folder holds
 ``dataset.json`` and / or ``manifest.jsonl``.
 """
@@ -38,7 +38,7 @@ def frame_name(index: int, kind: str) -> str:
 
 
 def view_indices(folder: Path) -> list[int]:
-    """Sorted indices of every view that has at least one ``frame_XXXXXXXX_*`` file in ``folder``."""
+    """Sorted indices of every view that has at least one ``frame_<8-digit view>_*`` file in ``folder``."""
     found = set()
     for p in folder.iterdir():
         m = FRAME_RE.match(p.name)
@@ -61,7 +61,7 @@ def kind_of(path: Path) -> str:
         raise usage(f"PATH: cannot list {path}: {exc}") from None
     if (path / "dataset.json").exists() or (path / "manifest.jsonl").exists():
         return "dataset"
-    raise usage(f"PATH: {path} is neither an instance folder (frame_XXXXXXXX_* files) "
+    raise usage(f"PATH: {path} is neither an instance folder (frame_<8-digit view>_* files) "
                 "nor a dataset folder (dataset.json / manifest.jsonl)")
 
 
@@ -168,7 +168,7 @@ def find_instance(path: Path, dataset: Path | None = None, record: dict | None =
     path = Path(path)
     views = view_indices(path)
     if not views:
-        raise PreviewError(f"{path}: no frame_XXXXXXXX_* files")
+        raise PreviewError(f"{path}: no frame_<8-digit view>_* files")
     for v in views:
         for kind in VIEW_FILES:
             f = path / frame_name(v, kind)
