@@ -42,8 +42,19 @@ import sys
 import time
 import traceback
 
-import bpy
-from mathutils import Matrix
+
+def _pin_to_cores() -> None:
+    """Confine this process to the cores the parent gave it, before bpy starts its thread pools:
+    TBB and Blender size their pools from the affinity mask, so a one-core worker makes no
+    idle pool threads that spin in sched_yield on the other workers' cores."""
+    cores = os.environ.get("SHAPENETCOCO_CPUS", "")
+    if cores:
+        os.sched_setaffinity(0, {int(c) for c in cores.split(",")})
+
+
+_pin_to_cores()
+import bpy  # noqa: E402
+from mathutils import Matrix  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from jobcheck import check_job  # noqa: E402
@@ -464,6 +475,7 @@ def render_to(scene, path: str, multilayer: bool) -> float:
 def run_job(job: dict) -> dict:
     timings = {"setup": 0.0, "rgb": 0.0, "peel": 0.0, "peel_last": 0.0}
     t0 = time.perf_counter()
+    cpu0 = os.times()
     reset_scene()
     scene = bpy.context.scene
     settings = job["render"]
@@ -540,6 +552,10 @@ def run_job(job: dict) -> dict:
     timings["total"] = time.perf_counter() - t0
     timings["device"] = device
     timings["rss_mb"] = rss_mb()
+    cpu1 = os.times()
+    timings["cpu_s"] = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)  # this process, all threads
+    timings["cpus"] = sorted(os.sched_getaffinity(0))
+    timings["pid"] = os.getpid()
     return timings
 
 

@@ -82,7 +82,8 @@ def main() -> None:
 @click.option("--split", "split_text", default="0.8,0.1,0.1", show_default=True,
               help="train,val,test fractions, assigned by hashing the model id.")
 @click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
-@click.option("--workers", type=int, default=1, show_default=True, help="Blender processes in parallel.")
+@click.option("--workers", "workers_text", default="auto", show_default=True,
+              help="Blender processes in parallel: N, or auto (one per core, at most one per instance and per 1.5 GB of free memory; one per GPU with --gpus).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
@@ -97,19 +98,23 @@ def main() -> None:
 @click.option("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: start a local one).")
 @click.option("--shard", help="I/N: only the I-th of N stable, disjoint parts of the instances (0 <= I < N).")
 @click.option("--threads", type=int, help="Cycles threads per worker (default: cores / workers).")
+@click.option("--no-pin", is_flag=True,
+              help="Do not pin each local worker to cores of its own (pinned when they fit the run's cores).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-             coco_annotations, split_text, split_file, workers, seed, timeout, half, memory_limit,
-             device, gpus, engine, executor, ray_address, shard, threads, no_progress):
+             coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
+             device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
+    from .executors import auto_workers, usable_cores
     from .generate import DatasetBusy, DatasetMismatch, Generator
 
     try:
+        workers = parse_workers(workers_text)
         config, items, split_of, background = resolve(
             out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-            coco_annotations, split_text, split_file, workers, seed, timeout, half)
+            coco_annotations, split_text, split_file, seed, timeout, half)
         if memory_limit is not None:
             if memory_limit < 256:
                 raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
@@ -126,6 +131,11 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             index, count = parse_shard(shard)
             items = [i for i in items if splits.shard_of(i.key, count) == index]
             config["shard"] = [index, count]
+        if workers is None:  # auto; with Ray the cluster's CPUs decide (make_executor)
+            workers = auto_workers(len(items), gpu_list) if executor == "local" else 1
+        config["workers"] = workers
+        config["pin"] = not no_pin
+        config.setdefault("threads", max(1, usable_cores() // workers))
         runner = make_executor(executor, ray_address, workers, config, gpu_list)
         gen = Generator(out, config, items, split_of, background, progress=not no_progress)
         gen.prepare_out()
@@ -149,7 +159,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
 
 def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-            coco_annotations, split_text, split_file, workers, seed, timeout, half):
+            coco_annotations, split_text, split_file, seed, timeout, half):
     """Check every argument and build (config, items, split_of, background source)."""
     from .sources import backgrounds as bgmod
 
@@ -226,8 +236,6 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         raise ArgError("--elevation", "must lie within [-90, 90] degrees")
     if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
         raise ArgError("--azimuth", "must lie within [-360, 360] degrees")
-    if workers < 1 or workers > 256:
-        raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
     if not timeout > 0:
         raise ArgError("--timeout", f"must be > 0 seconds, got {timeout}")
     if limit is not None and limit < 1:
@@ -333,10 +341,10 @@ def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, v
         split_of = splits.assign_by_hash(keys, fractions)
         split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}
 
-    config.update(seed=seed, timeout=timeout, workers=workers, half=bool(half), out=str(out.resolve()),
+    config.update(seed=seed, timeout=timeout, half=bool(half), out=str(out.resolve()),
                   categories=[c.name for c in cats], limit=limit, source=source_desc,
                   background=describe_background(background),
-                  split=split_desc, threads=max(1, (os.cpu_count() or 1) // workers))
+                  split=split_desc)
     return config, items, split_of, background
 
 
@@ -403,6 +411,19 @@ def check_device(device: str) -> None:
                        "use --device cpu or auto")
 
 
+def parse_workers(text: str) -> int | None:
+    """``--workers``: a count from 1 to 256, or None for auto."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        workers = int(text)
+    except ValueError:
+        raise ArgError("--workers", f"must be a number or auto, got {text!r}") from None
+    if not 1 <= workers <= 256:
+        raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
+    return workers
+
+
 def make_executor(kind: str, address: str | None, workers: int, config: dict, gpus: list[int]):
     from .executors import LocalExecutor, RayExecutor
 
@@ -416,7 +437,7 @@ def make_executor(kind: str, address: str | None, workers: int, config: dict, gp
     if address:
         raise ArgError("--ray-address", "only with --executor ray")
     return LocalExecutor(workers, int(config.get("threads", 0)), config.get("memory_limit_mb"),
-                         Path(config["out"]) / ".logs", gpus)
+                         Path(config["out"]) / ".logs", gpus, pin=bool(config.get("pin", True)))
 
 
 def describe_background(background) -> dict:

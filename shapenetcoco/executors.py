@@ -9,6 +9,7 @@ renames them, so an instance is complete or absent as with the local pool.
 
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -26,8 +27,9 @@ class LocalExecutor:
     name = "local"
 
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
-                 gpus: list[int] | None = None):
+                 gpus: list[int] | None = None, pin: bool = True):
         self.workers, self.threads, self.memory_limit_mb = workers, threads, memory_limit_mb
+        self.pin = pin
         self.log_dir, self.gpus = Path(log_dir), gpus or []
         self.local = threading.local()
         self.procs: list[WorkerProcess] = []
@@ -40,7 +42,8 @@ class LocalExecutor:
                 index = len(self.procs)
                 gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
                 proc = WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
-                                     memory_limit_mb=self.memory_limit_mb, gpu=gpu)
+                                     memory_limit_mb=self.memory_limit_mb, gpu=gpu,
+                                     cpus=core_set(index, self.workers, self.threads) if self.pin else None)
                 self.procs.append(proc)
             self.local.proc = proc
         return proc
@@ -155,6 +158,46 @@ class BuildActor:
 
             return None, failure_reason(exc)
         return built, None
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its affinity mask: a SLURM or cgroup cpuset counts)."""
+    return len(os.sched_getaffinity(0))
+
+
+def free_memory_mb() -> float | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+WORKER_MEMORY_MB = 1500  # a 640x480 worker peaks near 400 MB; ShapeNet's largest meshes need more
+
+
+def auto_workers(instances: int, gpus: list[int] | None = None) -> int:
+    """``--workers auto``: one per GPU with ``--gpus``; otherwise one per usable core (one-thread
+    workers pinned to their own cores beat one many-thread worker: README, Throughput), at most
+    one per instance and per ``WORKER_MEMORY_MB`` of available memory."""
+    if gpus:
+        return max(1, min(len(gpus), instances))
+    memory = free_memory_mb()
+    by_memory = int(memory // WORKER_MEMORY_MB) if memory else usable_cores()
+    return max(1, min(usable_cores(), instances, by_memory))
+
+
+def core_set(index: int, workers: int, threads: int) -> list[int] | None:
+    """The cores worker ``index`` of ``workers`` is pinned to: ``threads`` cores of its own out of
+    this process's affinity mask (which a SLURM or cgroup cpuset already narrows), or None (no
+    pinning) when the workers would not each get whole cores of their own."""
+    available = sorted(os.sched_getaffinity(0))
+    if threads < 1 or threads >= len(available) or workers * threads > len(available):
+        return None
+    return available[index * threads:(index + 1) * threads]
 
 
 def _ray_gpu_ids() -> list[int]:

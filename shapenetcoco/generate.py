@@ -39,7 +39,7 @@ from .splits import SPLITS
 
 # settings that change how a run goes, not what it makes: ignored when resuming
 RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", "limit", "categories",
-                "device", "gpus", "shard", "executor", "ray_address", "out")
+                "device", "gpus", "shard", "executor", "ray_address", "out", "pin")
 
 
 class DatasetMismatch(ValueError):
@@ -381,7 +381,7 @@ class Generator:
                     self.summary.made += 1
                     self.summary.views += views
                     for k, v in built.timings.items():
-                        if isinstance(v, (int, float)) and k != "rss_mb":
+                        if isinstance(v, (int, float)) and k not in ("rss_mb", "pid"):
                             self.summary.phases[k] = self.summary.phases.get(k, 0.0) + v
                     try:
                         mf.append_line(self.out / ".logs" / "timings.jsonl", {"key": item.key, **built.timings})

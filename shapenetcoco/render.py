@@ -27,8 +27,9 @@ class WorkerProcess:
     """One Blender worker. ``run(job_path, timeout)`` -> the worker's timings dict."""
 
     def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None,
-                 gpu: int | None = None):
+                 gpu: int | None = None, cpus: list[int] | None = None):
         self.log_path = Path(log_path)
+        self.cpus = cpus
         self.gpu = gpu
         self.threads = threads
         self.memory_limit_mb = memory_limit_mb
@@ -43,6 +44,8 @@ class WorkerProcess:
         if self.threads:
             env["SHAPENETCOCO_THREADS"] = str(self.threads)
 
+        if self.cpus:
+            env["SHAPENETCOCO_CPUS"] = ",".join(str(c) for c in self.cpus)
         if self.memory_limit_mb:
             env["SHAPENETCOCO_MEMORY_MB"] = str(self.memory_limit_mb)
         if self.gpu is not None:  # this worker sees only its own GPU

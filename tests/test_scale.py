@@ -112,7 +112,7 @@ def test_worker_memory_is_flat_over_many_instances(tmp_path):
     """One Blender worker renders 50 small instances in a row; its resident memory after the
     10th and the 50th instance differ by less than 60 MB (README, "Scale")."""
     out = tmp_path / "many"
-    run_cli("generate", out, "--limit", "17", "--views", "1", "--seed", "3", *SMALL, check=0)
+    run_cli("generate", out, "--limit", "17", "--views", "1", "--seed", "3", "--workers", "1", *SMALL, check=0)
     rss = [json.loads(l)["rss_mb"] for l in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
     assert len(rss) == 51
     growth = max(rss[10:]) - rss[10]
@@ -128,3 +128,58 @@ def test_eevee_rgb_with_cycles_maps(tmp_path):
     assert json.loads((out / "dataset.json").read_text())["config"]["engine"] == "eevee"
     report = verify(out, progress=False)
     assert report.ok, [f"{p.path}: {p.message}" for p in report.all_problems()]
+
+
+def worker_runs(out: Path) -> dict[int, dict]:
+    """Per Blender worker pid: the cores it ran on, its CPU and wall seconds, over the timings log."""
+    runs: dict[int, dict] = {}
+    for line in (out / ".logs" / "timings.jsonl").read_text().splitlines():
+        t = json.loads(line)
+        run = runs.setdefault(t["pid"], {"cpus": set(), "cpu_s": 0.0, "wall_s": 0.0})
+        run["cpus"].update(t["cpus"])
+        run["cpu_s"] += t["cpu_s"]
+        run["wall_s"] += t["total"]
+    return runs
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs two cores")
+def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
+    """--workers auto on this machine starts one one-thread worker per core (at most one per
+    instance), each pinned to a core no other worker has; a pinned worker's Blender keeps no
+    idle pool threads spinning on other cores, so its CPU time stays within its wall time.
+    With --no-pin every worker may run on every core."""
+    cores = sorted(os.sched_getaffinity(0))
+    out = tmp_path / "pinned"
+    run_cli("generate", out, "--limit", "2", "--categories", "cars", "--views", "2", "--seed", "4", *SMALL,
+            check=0)
+    runs = worker_runs(out)
+    assert len(runs) == 2, runs
+    pinned = [r["cpus"] for r in runs.values()]
+    assert all(len(c) == 1 for c in pinned) and pinned[0] != pinned[1], pinned
+    assert set().union(*pinned) <= set(cores)
+    for r in runs.values():
+        assert r["cpu_s"] <= 1.1 * r["wall_s"] + 0.05, runs
+
+    loose = tmp_path / "loose"
+    run_cli("generate", loose, "--limit", "2", "--categories", "cars", "--views", "2", "--seed", "4", *SMALL,
+            "--no-pin", check=0)
+    assert all(r["cpus"] == set(cores) for r in worker_runs(loose).values())
+    same_dataset(out, loose)
+
+
+def test_core_sets_and_auto_workers(monkeypatch):
+    from shapenetcoco import executors
+
+    monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {4, 5, 6, 7})
+    assert [executors.core_set(i, 4, 1) for i in range(4)] == [[4], [5], [6], [7]]
+    assert [executors.core_set(i, 2, 2) for i in range(2)] == [[4, 5], [6, 7]]
+    assert executors.core_set(0, 1, 1) == [4]
+    assert executors.core_set(0, 1, 4) is None  # the whole machine: nothing to confine
+    assert executors.core_set(0, 3, 2) is None  # 6 threads on 4 cores: let the kernel balance
+    monkeypatch.setattr(executors, "free_memory_mb", lambda: 64_000.0)
+    assert executors.auto_workers(100) == 4
+    assert executors.auto_workers(3) == 3
+    assert executors.auto_workers(0) == 1
+    assert executors.auto_workers(100, gpus=[0, 1]) == 2
+    monkeypatch.setattr(executors, "free_memory_mb", lambda: 2_000.0)
+    assert executors.auto_workers(100) == 1

@@ -29,22 +29,24 @@ def tmpfs(path: Path, size: str, readonly: bool = False):
         subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
-def test_disk_full_stops_then_resumes(tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_disk_full_stops_then_resumes(tmp_path, workers):
     full = tmp_path / "full"
     run_cli("generate", full, *ARGS, check=0)
     with tmpfs(tmp_path / "small", "3m") as disk:
         out = disk / "out"
-        result = run_cli("generate", out, *ARGS)
+        result = run_cli("generate", out, *ARGS, "--workers", workers)
         assert result.returncode == 3, result.stderr
         assert "full" in result.stderr and "run the same command again" in result.stderr
         listed = instances(out)
-        assert 1 <= len(listed) < 6  # it filled mid-run
+        # one worker fills the disk mid-run; two building side by side may fill it before either is done
+        assert (1 if workers == "1" else 0) <= len(listed) < 6
         for record in listed:  # nothing half-written is listed
             folder = out / record["split"] / record["synset"] / record["model_id"]
             assert len(list(folder.iterdir())) == 12
         assert not (out / ".partial").exists() or not any((out / ".partial").iterdir())
         subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
-        again = run_cli("generate", out, *ARGS)
+        again = run_cli("generate", out, *ARGS, "--workers", workers)
         assert again.returncode == 0, again.stderr
         assert {r["model_id"]: r["files"] for r in instances(out)} == \
             {r["model_id"]: r["files"] for r in instances(full)}
