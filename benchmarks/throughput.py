@@ -1,14 +1,20 @@
 """Views per second of ``generate`` for 1, 2 and N workers, phases of a view, peak memory per
-worker, and a projection for the full ShapeNetCOCO.
+worker, CPU per view in the driver, and a projection for the full ShapeNetCOCO.
 
-    python benchmarks/throughput.py --instances 6 --views 5             # 640x480, coco preset
-    python benchmarks/throughput.py --nodes 10 --cores-per-node 32      # projection inputs
+    python benchmarks/throughput.py --instances 2 --views 5 --repeats 3   # 640x480, coco preset
+    python benchmarks/throughput.py --nodes 10 --cores-per-node 32        # projection inputs
 
 Each configuration is a real ``shapenetcoco generate`` run into a fresh folder
-(embedded default, same seed), timed from its own timings log. Two settings
-are measured per worker count: Cycles threads = cores / workers (what
-generate does by default) and 1 thread per worker (the per-core rate that
-scales across cores and nodes).
+(embedded default, same seed), timed from the outside; phases come from its
+timings log and the driver's CPU from its runs log. The configurations, run in
+turn ``--repeats`` times (the figures are medians, so a noisy machine moves
+them less):
+
+- ``1 x cores``: one worker with every core's thread (``--workers 1``)
+- ``1 x 1``: one worker with one thread, pinned to one core
+- ``W x 1``: W one-thread workers, each pinned to its own core (``--workers auto``
+  for W = cores)
+- ``W x 1 no-pin``: the same, unpinned (the baseline for pinning, same run)
 """
 
 from __future__ import annotations
@@ -25,23 +31,24 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 FULL_VIEWS = 14_000 * 20  # ShapeNetCOCO: ~14,000 instances x 20 views
+PHASES = ("rgb", "peel", "peel_last", "write", "prepare", "finalize")
 
 
-def run(out: Path, args: argparse.Namespace, workers: int, threads: int | None) -> dict:
+def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool) -> dict:
     cmd = [sys.executable, "-m", "shapenetcoco.cli", "generate", str(out), "--limit", str(args.instances),
            "--categories", args.categories, "--views", str(args.views), "--width", str(args.width),
-           "--height", str(args.height), "--workers", str(workers), "--no-progress", "--seed", "0"]
-    if threads is not None:
-        cmd += ["--threads", str(threads)]
+           "--height", str(args.height), "--workers", str(workers), "--threads", str(threads),
+           "--no-progress", "--seed", "0"] + ([] if pin else ["--no-pin"])
     start = time.perf_counter()
     subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
     wall = time.perf_counter() - start
     timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
-    views = sum(args.views for _ in timings)
-    phases = {k: statistics.median(t[k] / args.views for t in timings)
-              for k in ("rgb", "peel", "peel_last", "write", "prepare", "finalize")}
-    return {"workers": workers, "threads": threads, "wall_s": wall, "views": views,
-            "views_per_s": views / wall, "phases_s_per_view": phases,
+    run_log = json.loads((out / ".logs" / "runs.jsonl").read_text().splitlines()[-1])
+    views = sum(t["views"] if "views" in t else args.views for t in timings)
+    return {"views": views, "wall_s": wall, "views_per_s": views / wall,
+            "phases_s_per_view": {k: statistics.median(t[k] / args.views for t in timings) for k in PHASES},
+            "worker_cpu_s_per_view": sum(t["cpu_s"] for t in timings) / views,
+            "driver_cpu_s_per_view": run_log["driver_cpu_s"] / views,
             "peak_rss_mb": max(t.get("rss_mb", 0.0) for t in timings)}
 
 
@@ -52,42 +59,53 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--max-workers", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--max-workers", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--nodes", type=int, default=10)
     ap.add_argument("--cores-per-node", type=int, default=32)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
-    counts = sorted({1, 2, args.max_workers})
-    results = []
+    cores = len(os.sched_getaffinity(0))
+    configs = [("1 x cores", 1, cores, True), ("1 x 1", 1, 1, True)]
+    for w in sorted({2, args.max_workers}):
+        configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False)]
+    runs: dict[str, list[dict]] = {c[0]: [] for c in configs}
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in counts:
-            for threads in (None, 1):
-                label = f"w{workers}-t{threads or 'auto'}"
-                results.append(run(Path(tmp) / label, args, workers, threads))
-                r = results[-1]
-                print(f"{workers} worker(s), threads {threads or 'cores/workers'}: {r['views_per_s']:.3f} views/s "
-                      f"({r['views']} views in {r['wall_s']:.1f} s), peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
-    one = next(r for r in results if r["workers"] == 1 and r["threads"] == 1)
-    two = next(r for r in results if r["workers"] == 2 and r["threads"] == 1)
-    print(f"\nscaling 1 -> 2 workers at 1 thread each: {two['views_per_s'] / one['views_per_s']:.2f}x")
-    auto1 = next(r for r in results if r["workers"] == 1 and r["threads"] is None)
-    auto2 = next(r for r in results if r["workers"] == 2 and r["threads"] is None)
-    print(f"default threads (cores / workers): 1 worker {auto1['views_per_s']:.3f}, "
-          f"2 workers {auto2['views_per_s']:.3f} views/s ({auto2['views_per_s'] / auto1['views_per_s']:.2f}x)")
-    print("\nseconds per view by phase (median over instances), 1 worker, default threads:")
-    for k, v in auto1["phases_s_per_view"].items():
-        print(f"  {k:10s} {v:.3f}")
-    # per-core rate: the best whole-machine rate over this machine's cores (a "1 thread" worker
-    # still keeps more than one core busy, so its own rate would overstate a core)
-    best = max(results, key=lambda r: r["views_per_s"])
-    per_core = best["views_per_s"] / (os.cpu_count() or 1)
-    cores = args.nodes * args.cores_per_node
-    hours = FULL_VIEWS / (per_core * cores) / 3600
-    print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core (best here: {best['workers']} "
-          f"worker(s), threads {best['threads'] or 'cores/workers'}) on {args.nodes} nodes x "
+        for rep in range(args.repeats):
+            for label, workers, threads, pin in configs:
+                r = run(Path(tmp) / f"{label.replace(' ', '_')}_{rep}", args, workers, threads, pin)
+                runs[label].append(r)
+                print(f"[{rep + 1}/{args.repeats}] {label:14s} {r['views_per_s']:.3f} views/s "
+                      f"({r['views']} views in {r['wall_s']:.1f} s)", flush=True)
+
+    def med(label: str, key: str = "views_per_s") -> float:
+        return statistics.median(r[key] for r in runs[label])
+
+    print(f"\n{cores} usable cores, {args.width}x{args.height}, medians of {args.repeats} runs")
+    print(f"{'workers x threads':18s} {'views/s':>8s} {'worker CPU s/view':>18s} {'driver CPU s/view':>18s} "
+          f"{'peak RSS MB':>12s}")
+    for label, *_ in configs:
+        print(f"{label:18s} {med(label):8.3f} {med(label, 'worker_cpu_s_per_view'):18.3f} "
+              f"{med(label, 'driver_cpu_s_per_view'):18.3f} {max(r['peak_rss_mb'] for r in runs[label]):12.0f}")
+    one = med("1 x 1")
+    for w in sorted({2, args.max_workers}):
+        print(f"scaling 1 -> {w} one-thread workers: {med(f'{w} x 1') / one:.2f}x; "
+              f"pinned / unpinned: {med(f'{w} x 1') / med(f'{w} x 1 no-pin'):.2f}x; "
+              f"against 1 x cores: {med(f'{w} x 1') / med('1 x cores'):.2f}x")
+    print("\nseconds per view by phase (median over instances and runs), 1 x 1:")
+    for k in PHASES:
+        print(f"  {k:10s} {statistics.median(r['phases_s_per_view'][k] for r in runs['1 x 1']):.3f}")
+    # per-core rate: one pinned one-thread worker is one core's worth
+    per_core = one
+    total = args.nodes * args.cores_per_node
+    hours = FULL_VIEWS / (per_core * total) / 3600
+    print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core on {args.nodes} nodes x "
           f"{args.cores_per_node} cores = {hours:.1f} h ({hours / 24:.2f} days) at {args.width}x{args.height}")
+    driver = med(f"{args.max_workers} x 1", "driver_cpu_s_per_view")
+    print(f"the driver spends {driver:.3f} CPU s per view, in each worker's own thread and almost all "
+          "outside the GIL (benchmarks/driver_writes.py)")
     if args.json:
-        args.json.write_text(json.dumps({"runs": results, "projection_hours": hours}, indent=1))
+        args.json.write_text(json.dumps({"runs": runs, "projection_hours": hours}, indent=1))
 
 
 if __name__ == "__main__":

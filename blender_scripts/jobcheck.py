@@ -18,10 +18,10 @@ class JobError(ValueError):
 def _number(job_field: str, value, lo=-math.inf, hi=math.inf, integer=False):
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise JobError(f"{job_field}: expected a number, got {value!r}")
-    if integer and int(value) != value:
-        raise JobError(f"{job_field}: expected an integer, got {value!r}")
     if not math.isfinite(value) or not lo <= value <= hi:
         raise JobError(f"{job_field}: {value!r} is outside [{lo}, {hi}]")
+    if integer and int(value) != value:  # finite here: int() cannot fail
+        raise JobError(f"{job_field}: expected an integer, got {value!r}")
     return value
 
 

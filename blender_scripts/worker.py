@@ -43,16 +43,51 @@ import time
 import traceback
 
 
-def _pin_to_cores() -> None:
-    """Confine this process to the cores the parent gave it, before bpy starts its thread pools:
-    TBB and Blender size their pools from the affinity mask, so a one-core worker makes no
-    idle pool threads that spin in sched_yield on the other workers' cores."""
-    cores = os.environ.get("SHAPENETCOCO_CPUS", "")
-    if cores:
-        os.sched_setaffinity(0, {int(c) for c in cores.split(",")})
+_CORE_LOCKS: list[int] = []  # fds whose flocks claim this worker's cores
 
 
-_pin_to_cores()
+def _claim_cores() -> list[int]:
+    """Pin this process to ``SHAPENETCOCO_PIN_CORES`` cores of its own, before bpy starts its
+    thread pools (TBB and Blender size them from the affinity mask, so a one-core worker keeps
+    no idle pool thread spinning in sched_yield on other workers' cores).
+
+    A core is claimed with an flock on ``<tmp>/shapenetcoco-cpu-<core>.lock``, held for the
+    life of the process (the kernel drops it when the process dies), so workers of one run,
+    of a Ray node's actors and of two runs on one machine each get cores no other worker
+    holds. Only cores of this process's affinity mask (a SLURM or cgroup cpuset) are tried;
+    with fewer free cores than asked the worker runs unpinned. Returns the claimed cores."""
+    wanted = int(os.environ.get("SHAPENETCOCO_PIN_CORES", "0") or 0)
+    if wanted < 1:
+        return []
+    import fcntl
+    import tempfile
+
+    held = []
+    for core in sorted(os.sched_getaffinity(0)):
+        path = os.path.join(tempfile.gettempdir(), f"shapenetcoco-cpu-{core}.lock")
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_CREAT, 0o644)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        held.append((core, fd))
+        if len(held) == wanted:
+            break
+    if len(held) < wanted:
+        for _, fd in held:
+            os.close(fd)
+        return []
+    _CORE_LOCKS.extend(fd for _, fd in held)
+    cores = [core for core, _ in held]
+    os.sched_setaffinity(0, cores)
+    return cores
+
+
+PINNED_CORES = _claim_cores()
 import bpy  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 

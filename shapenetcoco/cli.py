@@ -131,17 +131,19 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             index, count = parse_shard(shard)
             items = [i for i in items if splits.shard_of(i.key, count) == index]
             config["shard"] = [index, count]
-        if workers is None:  # auto; with Ray the cluster's CPUs decide (make_executor)
-            workers = auto_workers(len(items), gpu_list) if executor == "local" else 1
+        if workers is None and executor == "ray":  # auto: one one-thread actor per cluster CPU
+            config.setdefault("threads", 1)
+        elif workers is None:
+            workers = auto_workers(len(items), gpu_list)
         config["workers"] = workers
         config["pin"] = not no_pin
-        config.setdefault("threads", max(1, usable_cores() // workers))
+        config.setdefault("threads", max(1, usable_cores() // (workers or 1)))
         runner = make_executor(executor, ray_address, workers, config, gpu_list)
         gen = Generator(out, config, items, split_of, background, progress=not no_progress)
         gen.prepare_out()
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
-    summary = gen.run(workers=workers, executor=runner)
+    summary = gen.run(workers=workers or 1, executor=runner)
     click.echo(summary.line(), err=True)
     if summary.stopped:
         click.echo(f"stopped: {summary.stopped}", err=True)
@@ -424,7 +426,7 @@ def parse_workers(text: str) -> int | None:
     return workers
 
 
-def make_executor(kind: str, address: str | None, workers: int, config: dict, gpus: list[int]):
+def make_executor(kind: str, address: str | None, workers: int | None, config: dict, gpus: list[int]):
     from .executors import LocalExecutor, RayExecutor
 
     if kind == "ray":
@@ -432,7 +434,7 @@ def make_executor(kind: str, address: str | None, workers: int, config: dict, gp
             import ray  # noqa: F401
         except ImportError:
             raise ArgError("--executor", "ray is not installed: pip install -e '.[ray]'") from None
-        return RayExecutor(address, workers if workers > 1 else None, int(config.get("threads", 1)),
+        return RayExecutor(address, workers, int(config.get("threads", 1)),
                            config.get("memory_limit_mb"), gpus_per_task=1.0 if config["device"] != "cpu" else 0.0)
     if address:
         raise ArgError("--ray-address", "only with --executor ray")

@@ -43,7 +43,7 @@ class LocalExecutor:
                 gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
                 proc = WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
                                      memory_limit_mb=self.memory_limit_mb, gpu=gpu,
-                                     cpus=core_set(index, self.workers, self.threads) if self.pin else None)
+                                     pin_cores=pin_count(self.workers, self.threads) if self.pin else 0)
                 self.procs.append(proc)
             self.local.proc = proc
         return proc
@@ -143,8 +143,9 @@ class BuildActor:
             self.background = open_source(desc)
         log = Path(build_args["out"]) / ".logs" / f"ray-worker-{os.getpid()}.log"
         gpu_ids = _ray_gpu_ids()
+        # Ray places at most a node's CPUs / threads actors on it; each worker claims cores of its own
         self.proc = WorkerProcess(log, threads=threads, memory_limit_mb=memory_limit_mb,
-                                  gpu=gpu_ids[0] if gpu_ids else None)
+                                  gpu=gpu_ids[0] if gpu_ids else None, pin_cores=pin_count(1, threads))
 
     def build(self, item: MeshItem):
         from .generate import build_instance
@@ -190,14 +191,12 @@ def auto_workers(instances: int, gpus: list[int] | None = None) -> int:
     return max(1, min(usable_cores(), instances, by_memory))
 
 
-def core_set(index: int, workers: int, threads: int) -> list[int] | None:
-    """The cores worker ``index`` of ``workers`` is pinned to: ``threads`` cores of its own out of
-    this process's affinity mask (which a SLURM or cgroup cpuset already narrows), or None (no
-    pinning) when the workers would not each get whole cores of their own."""
-    available = sorted(os.sched_getaffinity(0))
-    if threads < 1 or threads >= len(available) or workers * threads > len(available):
-        return None
-    return available[index * threads:(index + 1) * threads]
+def pin_count(workers: int, threads: int) -> int:
+    """How many cores each of ``workers`` workers with ``threads`` Cycles threads claims for
+    itself (``threads``), or 0 (unpinned): when one worker has every core there is nothing to
+    confine, and when the workers oversubscribe the cores the kernel balances them better."""
+    cores = usable_cores()
+    return threads if 1 <= threads < cores and workers * threads <= cores else 0
 
 
 def _ray_gpu_ids() -> list[int]:

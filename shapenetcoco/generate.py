@@ -356,7 +356,7 @@ class Generator:
         ``workers`` Blender processes) and install the results as they come."""
         from .executors import LocalExecutor
 
-        start = time.perf_counter()
+        start, cpu0 = time.perf_counter(), os.times()
         done = self.done if self.done is not None else self.prepare_out()
         (self.out / "failures.jsonl").unlink(missing_ok=True)  # failures of this run only; retried
         todo = [i for i in self.items if i.key not in done]
@@ -417,7 +417,21 @@ class Generator:
             self.summary.stopped = self.summary.stopped or (
                 f"the disk holding {self.out} is full; free some space and run the same command again")
         self.summary.seconds = time.perf_counter() - start
+        self.log_run(cpu0)
         return self.summary
+
+    def log_run(self, cpu0: os.times_result) -> None:
+        """One line per run in ``.logs/runs.jsonl``: how it went (workers, threads, pinning,
+        wall and this driver's own CPU seconds, not its workers'), for benchmarks and post-mortems."""
+        cpu1 = os.times()
+        line = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "made": self.summary.made,
+                "failed": self.summary.failed, "views": self.summary.views, "wall_s": self.summary.seconds,
+                "driver_cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system),
+                **{k: self.config.get(k) for k in ("workers", "threads", "pin", "executor", "device", "engine")}}
+        try:
+            mf.append_line(self.out / ".logs" / "runs.jsonl", line)
+        except OSError:
+            pass  # a log line is not worth failing a run for
 
     def write_splits_and_counts(self) -> None:
         """Sort the manifest by key (the same bytes whatever the order instances finished in,

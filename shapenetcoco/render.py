@@ -27,9 +27,9 @@ class WorkerProcess:
     """One Blender worker. ``run(job_path, timeout)`` -> the worker's timings dict."""
 
     def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None,
-                 gpu: int | None = None, cpus: list[int] | None = None):
+                 gpu: int | None = None, pin_cores: int = 0):
         self.log_path = Path(log_path)
-        self.cpus = cpus
+        self.pin_cores = pin_cores  # claim this many cores of its own (blender_scripts/worker.py)
         self.gpu = gpu
         self.threads = threads
         self.memory_limit_mb = memory_limit_mb
@@ -44,8 +44,8 @@ class WorkerProcess:
         if self.threads:
             env["SHAPENETCOCO_THREADS"] = str(self.threads)
 
-        if self.cpus:
-            env["SHAPENETCOCO_CPUS"] = ",".join(str(c) for c in self.cpus)
+        if self.pin_cores:
+            env["SHAPENETCOCO_PIN_CORES"] = str(self.pin_cores)
         if self.memory_limit_mb:
             env["SHAPENETCOCO_MEMORY_MB"] = str(self.memory_limit_mb)
         if self.gpu is not None:  # this worker sees only its own GPU

@@ -6,13 +6,15 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from conftest import SMALL, instances, run_cli
+from conftest import ROOT, SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 
 ARGS = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "41", *SMALL]
@@ -69,6 +71,9 @@ def test_ray_executor_matches_local(single, tmp_path, ray_cluster):
     result = ray_generate(out)
     assert result.exit_code == 0, result.output
     same_dataset(out, single)
+    if len(os.sched_getaffinity(0)) >= 2:  # each actor's one-thread worker claimed a core of its own
+        pinned = [r["cpus"] for r in worker_runs(out).values()]
+        assert len(pinned) == 2 and all(len(c) == 1 for c in pinned) and pinned[0] != pinned[1], pinned
 
 
 def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
@@ -167,15 +172,13 @@ def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
     same_dataset(out, loose)
 
 
-def test_core_sets_and_auto_workers(monkeypatch):
+def test_pin_counts_and_auto_workers(monkeypatch):
     from shapenetcoco import executors
 
     monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {4, 5, 6, 7})
-    assert [executors.core_set(i, 4, 1) for i in range(4)] == [[4], [5], [6], [7]]
-    assert [executors.core_set(i, 2, 2) for i in range(2)] == [[4, 5], [6, 7]]
-    assert executors.core_set(0, 1, 1) == [4]
-    assert executors.core_set(0, 1, 4) is None  # the whole machine: nothing to confine
-    assert executors.core_set(0, 3, 2) is None  # 6 threads on 4 cores: let the kernel balance
+    assert executors.pin_count(4, 1) == 1 and executors.pin_count(2, 2) == 2 and executors.pin_count(1, 1) == 1
+    assert executors.pin_count(1, 4) == 0  # the whole machine: nothing to confine
+    assert executors.pin_count(3, 2) == 0  # 6 threads on 4 cores: let the kernel balance
     monkeypatch.setattr(executors, "free_memory_mb", lambda: 64_000.0)
     assert executors.auto_workers(100) == 4
     assert executors.auto_workers(3) == 3
@@ -183,3 +186,19 @@ def test_core_sets_and_auto_workers(monkeypatch):
     assert executors.auto_workers(100, gpus=[0, 1]) == 2
     monkeypatch.setattr(executors, "free_memory_mb", lambda: 2_000.0)
     assert executors.auto_workers(100) == 1
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs two cores")
+def test_two_runs_at_once_get_cores_of_their_own(tmp_path):
+    """Two generate runs on one machine, one one-thread worker each: the flock claims give
+    their workers different cores (pinning by worker index alone would put both on the first)."""
+    args = ["--limit", "2", "--categories", "cars", "--views", "3", "--seed", "6", "--workers", "1",
+            "--threads", "1", *SMALL]
+    procs = [subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(tmp_path / name), *args],
+                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+             for name in ("a", "b")]
+    for proc in procs:
+        assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    (a,), (b,) = worker_runs(tmp_path / "a").values(), worker_runs(tmp_path / "b").values()
+    assert len(a["cpus"]) == 1 and len(b["cpus"]) == 1 and a["cpus"] != b["cpus"], (a, b)
+    same_dataset(tmp_path / "a", tmp_path / "b")

@@ -292,6 +292,7 @@ def test_job_validation_only_raises_job_error(tmp_path, field, value):
     (["views", 0, "K"], [[30, 0, 99], [0, 30, 11.5], [0, 0, 1]], "principal point"),
     (["views", 0, "world_to_camera"], (2 * np.eye(4)).tolist(), "rigid"),
     (["views", 0, "lights", 0, "energy"], -1, "energy"), (["raw_dir"], "", "raw_dir"),
+    (["render", "width"], float("nan"), "render.width"), (["render", "samples"], float("inf"), "render.samples"),
 ])
 def test_job_validation_rejects_out_of_range(tmp_path, field, value, needle):
     from blender_scripts.jobcheck import JobError, check_job
