@@ -83,7 +83,8 @@ def main() -> None:
               help="train,val,test fractions, assigned by hashing the model id.")
 @click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
 @click.option("--workers", "workers_text", default="auto", show_default=True,
-              help="Blender processes in parallel: N, or auto (one per core, at most one per instance and per 1.5 GB of free memory; one per GPU with --gpus).")
+              help="Blender processes in parallel: N, or auto (one per core, at most one per instance "
+                   "and per 1.5 GB of free memory; one per GPU with --gpus).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")

@@ -145,7 +145,8 @@ class BuildActor:
         gpu_ids = _ray_gpu_ids()
         # Ray places at most a node's CPUs / threads actors on it; each worker claims cores of its own
         self.proc = WorkerProcess(log, threads=threads, memory_limit_mb=memory_limit_mb,
-                                  gpu=gpu_ids[0] if gpu_ids else None, pin_cores=pin_count(1, threads))
+                                  gpu=gpu_ids[0] if gpu_ids else None,
+                                  pin_cores=pin_count(1, threads) if build_args["config"].get("pin", True) else 0)
 
     def build(self, item: MeshItem):
         from .generate import build_instance
