@@ -125,8 +125,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
                 raise ArgError("--threads", f"must be between 1 and 1024, got {threads}")
             config["threads"] = threads
         gpu_list = parse_gpus(gpus)
-        if device != "cpu":
-            check_device(device)
+        found_gpus = check_device(device) if device != "cpu" else 0
         config.update(device=device, engine=engine, executor=executor)
         if shard is not None:
             index, count = parse_shard(shard)
@@ -135,7 +134,9 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         if workers is None and executor == "ray":  # auto: one one-thread actor per cluster CPU
             config.setdefault("threads", 1)
         elif workers is None:
-            workers = auto_workers(len(items), gpu_list)
+            if found_gpus > 1 and not gpu_list:  # auto: one worker on each GPU
+                gpu_list = list(range(found_gpus))
+            workers = auto_workers(len(items), gpu_list, gpu_render=found_gpus > 0)
         config["workers"] = workers
         config["pin"] = not no_pin
         config.setdefault("threads", max(1, usable_cores() // (workers or 1)))
@@ -395,8 +396,9 @@ def parse_shard(text: str) -> tuple[int, int]:
     return index, count
 
 
-def check_device(device: str) -> None:
-    """Ask Cycles (in a short Blender process) which GPU kinds it finds; ArgError if the one asked for is absent."""
+def check_device(device: str) -> int:
+    """Ask Cycles (in a short Blender process) which GPU kinds it finds; ArgError if the one asked
+    for is absent. Returns how many GPUs ``device`` will render on (0: auto falls back to the CPU)."""
     import json
     import subprocess
 
@@ -412,6 +414,8 @@ def check_device(device: str) -> None:
         kinds = ", ".join(k.lower() for k, v in found.items() if v) or "none"
         raise ArgError("--device", f"no {device.upper()} device found by Cycles (GPU kinds here: {kinds}); "
                        "use --device cpu or auto")
+    kind = device.upper() if device != "auto" else next((k for k in ("OPTIX", "CUDA") if found.get(k)), None)
+    return len(found.get(kind, [])) if kind else 0
 
 
 def parse_workers(text: str) -> int | None:

@@ -181,12 +181,15 @@ def free_memory_mb() -> float | None:
 WORKER_MEMORY_MB = 1500  # a 640x480 worker peaks near 400 MB; ShapeNet's largest meshes need more
 
 
-def auto_workers(instances: int, gpus: list[int] | None = None) -> int:
-    """``--workers auto``: one per GPU with ``--gpus``; otherwise one per usable core (one-thread
-    workers pinned to their own cores beat one many-thread worker: README, Throughput), at most
-    one per instance and per ``WORKER_MEMORY_MB`` of available memory."""
+def auto_workers(instances: int, gpus: list[int] | None = None, gpu_render: bool = False) -> int:
+    """``--workers auto``: one per GPU of ``gpus``; one for a single GPU (``gpu_render``);
+    otherwise one per usable core (one-thread workers pinned to their own cores beat one
+    many-thread worker: README, Throughput), at most one per instance and per
+    ``WORKER_MEMORY_MB`` of available memory."""
     if gpus:
         return max(1, min(len(gpus), instances))
+    if gpu_render:
+        return 1
     memory = free_memory_mb()
     by_memory = int(memory // WORKER_MEMORY_MB) if memory else usable_cores()
     return max(1, min(usable_cores(), instances, by_memory))

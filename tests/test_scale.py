@@ -184,6 +184,7 @@ def test_pin_counts_and_auto_workers(monkeypatch):
     assert executors.auto_workers(3) == 3
     assert executors.auto_workers(0) == 1
     assert executors.auto_workers(100, gpus=[0, 1]) == 2
+    assert executors.auto_workers(100, gpu_render=True) == 1  # one GPU: one worker with every core
     monkeypatch.setattr(executors, "free_memory_mb", lambda: 2_000.0)
     assert executors.auto_workers(100) == 1
 
@@ -202,3 +203,33 @@ def test_two_runs_at_once_get_cores_of_their_own(tmp_path):
     (a,), (b,) = worker_runs(tmp_path / "a").values(), worker_runs(tmp_path / "b").values()
     assert len(a["cpus"]) == 1 and len(b["cpus"]) == 1 and a["cpus"] != b["cpus"], (a, b)
     same_dataset(tmp_path / "a", tmp_path / "b")
+
+
+def cycles_gpu_kinds() -> dict:
+    probe = subprocess.run([sys.executable, str(ROOT / "blender_scripts" / "devices.py")], capture_output=True,
+                           text=True, timeout=120)
+    return {k: v for k, v in json.loads(probe.stdout.strip().splitlines()[-1]).items() if v}
+
+
+def test_devices_on_a_cpu_only_machine(single, tmp_path):
+    """--device cuda / optix where Cycles finds none: one line, exit 2, nothing written;
+    --device auto falls back to the CPU (recorded per instance) and makes the same dataset."""
+    if cycles_gpu_kinds().get("CUDA") or cycles_gpu_kinds().get("OPTIX"):
+        pytest.skip("this machine has a GPU: the CPU-only behaviour is not what it shows")
+    for device in ("cuda", "optix"):
+        result = run_cli("generate", tmp_path / device, *ARGS, "--device", device)
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1, result.stderr
+        assert f"no {device.upper()} device found" in lines[0] and "--device" in lines[0]
+        assert not (tmp_path / device).exists()
+    out = tmp_path / "auto"
+    run_cli("generate", out, *ARGS, "--device", "auto", check=0)
+    timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
+    assert {t["device"] for t in timings} == {"cpu"} and len(timings) == 4
+    assert len({t["pid"] for t in timings}) == min(2, len(os.sched_getaffinity(0)))  # auto: workers per core
+
+    def data_files(folder: Path) -> dict:  # job files record the device asked for; the data must not differ
+        return {r["model_id"]: {k: v for k, v in r["files"].items() if not k.startswith("jobs/")}
+                for r in instances(folder)}
+
+    assert data_files(out) == data_files(single)
