@@ -509,6 +509,7 @@ def render_to(scene, path: str, multilayer: bool) -> float:
 
 def run_job(job: dict) -> dict:
     timings = {"setup": 0.0, "rgb": 0.0, "peel": 0.0, "peel_last": 0.0}
+    per_view: dict[str, list[float]] = {"rgb": [], "peel": [], "peel_last": []}  # seconds, in view order
     t0 = time.perf_counter()
     cpu0 = os.times()
     reset_scene()
@@ -532,7 +533,8 @@ def run_job(job: dict) -> dict:
         for view in views:
             place_camera(cam, view, width, height)
             lights = place_lights(scene, view.get("lights", []), lights)
-            timings["rgb"] += render_to(scene, os.path.join(raw, f"rgb_{view['index']:04d}.exr"), False)
+            per_view["rgb"].append(render_to(scene, os.path.join(raw, f"rgb_{view['index']:04d}.exr"), False))
+            timings["rgb"] += per_view["rgb"][-1]
         for obj in lights:
             obj.hide_render = True
         scene.render.engine = "CYCLES"
@@ -569,7 +571,8 @@ def run_job(job: dict) -> dict:
     for view in views:
         place_camera(cam, view, width, height)
         first = os.path.join(raw, f"peel0_{view['index']:04d}.exr")
-        timings["peel"] += render_to(scene, first, True)
+        per_view["peel"].append(render_to(scene, first, True))
+        timings["peel"] += per_view["peel"][-1]
         t2 = time.perf_counter()
         # a new file name per view: a reload of the same path does not reach Cycles'
         # persistent data, a changed filepath does
@@ -577,14 +580,16 @@ def run_job(job: dict) -> dict:
         write_count_exr(view_count, read_hits(first))
         count_image.filepath = view_count
         count_image.reload()
-        timings["peel_last"] += time.perf_counter() - t2
-        timings["peel_last"] += render_to(scene, os.path.join(raw, f"peel_{view['index']:04d}.exr"), True)
+        last = time.perf_counter() - t2 + render_to(scene, os.path.join(raw, f"peel_{view['index']:04d}.exr"), True)
+        per_view["peel_last"].append(last)
+        timings["peel_last"] += last
         os.remove(first)
     bpy.data.images.remove(count_image)
     for name in os.listdir(raw):
         if name.startswith("count"):
             os.remove(os.path.join(raw, name))
     timings["total"] = time.perf_counter() - t0
+    timings["per_view"] = per_view  # the first view's renders also build the BVH; later ones reuse it
     timings["device"] = device
     timings["rss_mb"] = rss_mb()
     cpu1 = os.times()

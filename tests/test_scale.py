@@ -164,6 +164,10 @@ def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
     assert set().union(*pinned) <= set(cores)
     for r in runs.values():
         assert r["cpu_s"] <= 1.1 * r["wall_s"] + 0.05, runs
+    for line in (out / ".logs" / "timings.jsonl").read_text().splitlines():  # every render, in view order
+        per_view = json.loads(line)["per_view"]
+        assert {k: len(v) for k, v in per_view.items()} == {"rgb": 2, "peel": 2, "peel_last": 2}
+        assert all(t > 0 for v in per_view.values() for t in v)
 
     loose = tmp_path / "loose"
     run_cli("generate", loose, "--limit", "2", "--categories", "cars", "--views", "2", "--seed", "4", *SMALL,
