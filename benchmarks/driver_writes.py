@@ -14,6 +14,7 @@ Printed: medians over repeats of t1, the two-thread time, S, p, g.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import tempfile
@@ -25,11 +26,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from shapenetcoco import catalog, composite, meshprep, plan  # noqa: E402
+from shapenetcoco import composite, meshprep, plan  # noqa: E402
 from shapenetcoco.render import WorkerProcess  # noqa: E402
 from shapenetcoco.sources.backgrounds import open_source  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
-from view_phases import write_warmup  # noqa: E402
+from view_phases import scaled_preset, write_warmup  # noqa: E402
 
 
 def main() -> None:
@@ -41,18 +42,14 @@ def main() -> None:
     ap.add_argument("--per-core", type=float, default=0.565,
                     help="views/s of one one-thread worker (benchmarks/throughput.py, '1 x 1')")
     args = ap.parse_args()
-    config = catalog.load_preset("coco")
-    scale = args.width / config["width"]
-    config.update(views=args.views, seed=0, width=args.width, height=args.height,
-                  fx=config["fx"] * scale, fy=config["fy"] * scale,
-                  cx=(config["cx"] + 0.5) * scale - 0.5, cy=(config["cy"] + 0.5) * scale - 0.5)
+    config = scaled_preset(args.width, args.height, args.views)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         item = MeshItem("cars", "02958343", "bench-car", procedural=("cars", 0, 0))
         mesh = meshprep.prepare(item, tmp, tmp / "src")
         raw = tmp / "raw"
         job, meta, bgs = plan.build_job(item, mesh, config, str(raw), open_source("panoramas"))
-        (tmp / "job.json").write_text(__import__("json").dumps(job))
+        (tmp / "job.json").write_text(json.dumps(job))
         worker = WorkerProcess(tmp / "worker.log")
         worker.run(write_warmup(tmp, mesh), 600)
         worker.run(tmp / "job.json", 3600)

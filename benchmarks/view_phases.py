@@ -107,11 +107,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
 
-    config = catalog.load_preset("coco")
-    scale = args.width / config["width"]
-    config.update(views=args.views, seed=0, width=args.width, height=args.height,
-                  fx=config["fx"] * scale, fy=config["fy"] * scale,
-                  cx=(config["cx"] + 0.5) * scale - 0.5, cy=(config["cy"] + 0.5) * scale - 0.5)
+    config = scaled_preset(args.width, args.height, args.views)
     background = open_source("panoramas")
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,6 +133,16 @@ def main() -> None:
     print_table(results, args)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
+
+
+def scaled_preset(width: int, height: int, views: int) -> dict:
+    """The coco preset at ``width`` x ``height`` (intrinsics scaled as ``generate`` does), seed 0."""
+    config = catalog.load_preset("coco")
+    scale = width / config["width"]
+    config.update(views=views, seed=0, width=width, height=height,
+                  fx=config["fx"] * scale, fy=config["fy"] * scale,
+                  cx=(config["cx"] + 0.5) * scale - 0.5, cy=(config["cy"] + 0.5) * scale - 0.5)
+    return config
 
 
 def write_warmup(work: Path, mesh) -> Path:
