@@ -67,7 +67,7 @@ def main() -> None:
     args = ap.parse_args()
     cores = len(os.sched_getaffinity(0))
     configs = [("1 x cores", 1, cores, True), ("1 x 1", 1, 1, True)]
-    for w in sorted({2, args.max_workers}):
+    for w in sorted({2, args.max_workers} - {1}):
         configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False)]
     runs: dict[str, list[dict]] = {c[0]: [] for c in configs}
     with tempfile.TemporaryDirectory() as tmp:
@@ -88,7 +88,7 @@ def main() -> None:
         print(f"{label:18s} {med(label):8.3f} {med(label, 'worker_cpu_s_per_view'):18.3f} "
               f"{med(label, 'driver_cpu_s_per_view'):18.3f} {max(r['peak_rss_mb'] for r in runs[label]):12.0f}")
     one = med("1 x 1")
-    for w in sorted({2, args.max_workers}):
+    for w in sorted({2, args.max_workers} - {1}):
         print(f"scaling 1 -> {w} one-thread workers: {med(f'{w} x 1') / one:.2f}x; "
               f"pinned / unpinned: {med(f'{w} x 1') / med(f'{w} x 1 no-pin'):.2f}x; "
               f"against 1 x cores: {med(f'{w} x 1') / med('1 x cores'):.2f}x")

@@ -83,8 +83,8 @@ def main() -> None:
               help="train,val,test fractions, assigned by hashing the model id.")
 @click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
 @click.option("--workers", "workers_text", default="auto", show_default=True,
-              help="Blender processes in parallel: N, or auto (one per core, at most one per instance "
-                   "and per 1.5 GB of free memory; one per GPU with --gpus).")
+              help="Blender processes in parallel: N, or auto (one per core, or per --threads cores; at most "
+                   "one per instance left and per 1.5 GB of free memory; one per GPU on GPU devices).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
 @click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
@@ -131,18 +131,23 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             index, count = parse_shard(shard)
             items = [i for i in items if splits.shard_of(i.key, count) == index]
             config["shard"] = [index, count]
+        check_executor(executor, ray_address)
+        gen = Generator(out, config, items, split_of, background, progress=not no_progress)
+        done = gen.prepare_out()
+        # runtime settings (not part of dataset.json), sized by the instances left to build
         if workers is None and executor == "ray":  # auto: one one-thread actor per cluster CPU
             config.setdefault("threads", 1)
         elif workers is None:
             if found_gpus > 1 and not gpu_list:  # auto: one worker on each GPU
-                gpu_list = list(range(found_gpus))
-            workers = auto_workers(len(items), gpu_list, gpu_render=found_gpus > 0)
+                gpu_list = visible_gpus(found_gpus)
+            workers = auto_workers(len([i for i in items if i.key not in done]), gpu_list,
+                                   gpu_render=found_gpus > 0, threads=config.get("threads"),
+                                   memory_limit_mb=config.get("memory_limit_mb"))
         config["workers"] = workers
         config["pin"] = not no_pin
         config.setdefault("threads", max(1, usable_cores() // (workers or 1)))
         runner = make_executor(executor, ray_address, workers, config, gpu_list)
-        gen = Generator(out, config, items, split_of, background, progress=not no_progress)
-        gen.prepare_out()
+        config["pin_cores"] = getattr(runner, "pin_cores", None)  # None: each Ray actor decides
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
     summary = gen.run(workers=workers or 1, executor=runner)
@@ -418,6 +423,13 @@ def check_device(device: str) -> int:
     return len(found.get(kind, [])) if kind else 0
 
 
+def visible_gpus(count: int) -> list:
+    """The first ``count`` GPUs as CUDA_VISIBLE_DEVICES names them (a scheduler's allocation,
+    possibly UUIDs), else the indices 0..count-1; worker k gets entry k % count."""
+    visible = [g.strip() for g in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if g.strip()]
+    return visible[:count] if visible else list(range(count))
+
+
 def parse_workers(text: str) -> int | None:
     """``--workers``: a count from 1 to 256, or None for auto."""
     if text.strip().lower() == "auto":
@@ -431,18 +443,23 @@ def parse_workers(text: str) -> int | None:
     return workers
 
 
-def make_executor(kind: str, address: str | None, workers: int | None, config: dict, gpus: list[int]):
-    from .executors import LocalExecutor, RayExecutor
-
+def check_executor(kind: str, address: str | None) -> None:
     if kind == "ray":
         try:
             import ray  # noqa: F401
         except ImportError:
             raise ArgError("--executor", "ray is not installed: pip install -e '.[ray]'") from None
-        return RayExecutor(address, workers, int(config.get("threads", 1)),
-                           config.get("memory_limit_mb"), gpus_per_task=1.0 if config["device"] != "cpu" else 0.0)
-    if address:
+    elif address:
         raise ArgError("--ray-address", "only with --executor ray")
+
+
+def make_executor(kind: str, address: str | None, workers: int | None, config: dict, gpus: list[int]):
+    from .executors import LocalExecutor, RayExecutor
+
+    if kind == "ray":
+        return RayExecutor(address, workers, int(config.get("threads", 1)), config.get("memory_limit_mb"),
+                           gpus_per_task=1.0 if config["device"] != "cpu" else 0.0,
+                           device_auto=config["device"] == "auto")
     return LocalExecutor(workers, int(config.get("threads", 0)), config.get("memory_limit_mb"),
                          Path(config["out"]) / ".logs", gpus, pin=bool(config.get("pin", True)))
 

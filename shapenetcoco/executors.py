@@ -29,7 +29,7 @@ class LocalExecutor:
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
                  gpus: list[int] | None = None, pin: bool = True):
         self.workers, self.threads, self.memory_limit_mb = workers, threads, memory_limit_mb
-        self.pin = pin
+        self.pin_cores = pin_count(workers, threads) if pin else 0  # cores each worker claims; 0: unpinned
         self.log_dir, self.gpus = Path(log_dir), gpus or []
         self.local = threading.local()
         self.procs: list[WorkerProcess] = []
@@ -43,7 +43,7 @@ class LocalExecutor:
                 gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
                 proc = WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
                                      memory_limit_mb=self.memory_limit_mb, gpu=gpu,
-                                     pin_cores=pin_count(self.workers, self.threads) if self.pin else 0)
+                                     pin_cores=self.pin_cores)
                 self.procs.append(proc)
             self.local.proc = proc
         return proc
@@ -78,9 +78,10 @@ class RayExecutor:
     name = "ray"
 
     def __init__(self, address: str | None, workers: int | None, threads: int, memory_limit_mb: int | None,
-                 gpus_per_task: float = 0.0, retries: int = 3):
+                 gpus_per_task: float = 0.0, retries: int = 3, device_auto: bool = False):
         self.address, self.workers, self.threads = address, workers, threads
         self.memory_limit_mb, self.gpus_per_task, self.retries = memory_limit_mb, gpus_per_task, retries
+        self.device_auto = device_auto
 
     def run(self, build_args: dict, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool]) -> None:
         import ray
@@ -90,7 +91,15 @@ class RayExecutor:
             ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
                      ignore_reinit_error=True)
         try:
-            slots = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1) // max(self.threads, 1)))
+            resources = ray.cluster_resources()
+            gpus = int(resources.get("GPU", 0))
+            if self.gpus_per_task and not gpus:
+                if not self.device_auto:
+                    raise RuntimeError("--device asks for GPUs but the Ray cluster has none (ray status)")
+                self.gpus_per_task = 0.0  # --device auto: the actors render on their CPUs
+            slots = self.workers or max(1, int(resources.get("CPU", 1) // max(self.threads, 1)))
+            if self.gpus_per_task:  # an actor waiting for a GPU that never frees would hang the run
+                slots = min(slots, max(1, int(gpus // self.gpus_per_task)))
             actor_cls = ray.remote(max_restarts=-1, max_task_retries=self.retries)(BuildActor)
             actors = [actor_cls.options(num_cpus=self.threads, num_gpus=self.gpus_per_task).remote(
                 build_args, self.threads, self.memory_limit_mb) for _ in range(min(slots, max(len(items), 1)))]
@@ -163,36 +172,51 @@ class BuildActor:
 
 
 def usable_cores() -> int:
-    """Cores this process may run on (its affinity mask: a SLURM or cgroup cpuset counts)."""
-    return len(os.sched_getaffinity(0))
+    """Cores this process may run on (its affinity mask: a SLURM or cgroup cpuset counts;
+    every logical CPU elsewhere)."""
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux only
+    return len(affinity(0)) if affinity else os.cpu_count() or 1
 
 
 def free_memory_mb() -> float | None:
+    """Memory available to this process in MB: the host's MemAvailable, or less where a cgroup
+    (SLURM's --mem, a container) caps it."""
+    free = None
     try:
         with open("/proc/meminfo") as f:
             for line in f:
                 if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) / 1024.0
+                    free = int(line.split()[1]) / 1024.0
     except OSError:
         pass
-    return None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit != "max":
+            used = int(Path("/sys/fs/cgroup/memory.current").read_text())
+            capped = (int(limit) - used) / 2**20
+            free = capped if free is None else min(free, capped)
+    except (OSError, ValueError):
+        pass
+    return free
 
 
 WORKER_MEMORY_MB = 1500  # a 640x480 worker peaks near 400 MB; ShapeNet's largest meshes need more
 
 
-def auto_workers(instances: int, gpus: list[int] | None = None, gpu_render: bool = False) -> int:
+def auto_workers(instances: int, gpus: list | None = None, gpu_render: bool = False, threads: int | None = None,
+                 memory_limit_mb: int | None = None) -> int:
     """``--workers auto``: one per GPU of ``gpus``; one for a single GPU (``gpu_render``);
-    otherwise one per usable core (one-thread workers pinned to their own cores beat one
-    many-thread worker: README, Throughput), at most one per instance and per
-    ``WORKER_MEMORY_MB`` of available memory."""
+    otherwise one per ``threads`` usable cores (default 1: one-thread workers pinned to their
+    own cores beat one many-thread worker: README, Throughput), at most one per instance to
+    build and per ``WORKER_MEMORY_MB`` (or ``--memory-limit``) of available memory."""
     if gpus:
         return max(1, min(len(gpus), instances))
     if gpu_render:
         return 1
     memory = free_memory_mb()
-    by_memory = int(memory // WORKER_MEMORY_MB) if memory else usable_cores()
-    return max(1, min(usable_cores(), instances, by_memory))
+    per_worker = max(WORKER_MEMORY_MB, memory_limit_mb or 0)
+    by_memory = int(memory // per_worker) if memory else usable_cores()
+    return max(1, min(usable_cores() // max(threads or 1, 1), instances, by_memory))
 
 
 def pin_count(workers: int, threads: int) -> int:

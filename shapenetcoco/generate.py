@@ -39,7 +39,7 @@ from .splits import SPLITS
 
 # settings that change how a run goes, not what it makes: ignored when resuming
 RUNTIME_KEYS = ("workers", "timeout", "threads", "progress", "memory_limit_mb", "limit", "categories",
-                "device", "gpus", "shard", "executor", "ray_address", "out", "pin")
+                "device", "gpus", "shard", "executor", "ray_address", "out", "pin", "pin_cores")
 
 
 class DatasetMismatch(ValueError):
@@ -427,7 +427,8 @@ class Generator:
         line = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "made": self.summary.made,
                 "failed": self.summary.failed, "views": self.summary.views, "wall_s": self.summary.seconds,
                 "driver_cpu_s": (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system),
-                **{k: self.config.get(k) for k in ("workers", "threads", "pin", "executor", "device", "engine")}}
+                **{k: self.config.get(k) for k in ("workers", "threads", "pin", "pin_cores", "executor", "device",
+                                                  "engine")}}
         try:
             mf.append_line(self.out / ".logs" / "runs.jsonl", line)
         except OSError:

@@ -27,7 +27,7 @@ class WorkerProcess:
     """One Blender worker. ``run(job_path, timeout)`` -> the worker's timings dict."""
 
     def __init__(self, log_path: Path, threads: int = 0, memory_limit_mb: int | None = None,
-                 gpu: int | None = None, pin_cores: int = 0):
+                 gpu: int | str | None = None, pin_cores: int = 0):
         self.log_path = Path(log_path)
         self.pin_cores = pin_cores  # claim this many cores of its own (blender_scripts/worker.py)
         self.gpu = gpu

@@ -63,7 +63,8 @@ def ray_generate(out: Path, extra=()):
 
     from shapenetcoco.cli import main
 
-    return CliRunner().invoke(main, ["generate", str(out), *ARGS, "--executor", "ray", "--workers", "2", *extra])
+    return CliRunner().invoke(main, ["generate", str(out), *ARGS, "--executor", "ray", "--workers", "2",
+                                     "--threads", "1", *extra])
 
 
 def test_ray_executor_matches_local(single, tmp_path, ray_cluster):
@@ -155,8 +156,9 @@ def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
     With --no-pin every worker may run on every core."""
     cores = sorted(os.sched_getaffinity(0))
     out = tmp_path / "pinned"
+    env = own_locks(tmp_path)
     run_cli("generate", out, "--limit", "2", "--categories", "cars", "--views", "2", "--seed", "4", *SMALL,
-            check=0)
+            check=0, env=env)
     runs = worker_runs(out)
     assert len(runs) == 2, runs
     pinned = [r["cpus"] for r in runs.values()]
@@ -171,7 +173,7 @@ def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
 
     loose = tmp_path / "loose"
     run_cli("generate", loose, "--limit", "2", "--categories", "cars", "--views", "2", "--seed", "4", *SMALL,
-            "--no-pin", check=0)
+            "--no-pin", check=0, env=env)
     assert all(r["cpus"] == set(cores) for r in worker_runs(loose).values())
     same_dataset(out, loose)
 
@@ -193,19 +195,46 @@ def test_pin_counts_and_auto_workers(monkeypatch):
     assert executors.auto_workers(100) == 1
 
 
+def own_locks(tmp_path: Path) -> dict:
+    """An environment whose TMPDIR (where workers claim cores) no other run on this machine shares."""
+    locks = tmp_path / "locks"
+    locks.mkdir(exist_ok=True)
+    return dict(os.environ, TMPDIR=str(locks))
+
+
+def hold_core(env: dict, core: int):
+    """Claim ``core`` as another worker would (an flock on its lock file); returns the open file."""
+    import fcntl
+    import socket
+
+    f = open(Path(env["TMPDIR"]) / f"shapenetcoco-{socket.gethostname()}-cpu-{core}.lock", "w")
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return f
+
+
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs two cores")
-def test_two_runs_at_once_get_cores_of_their_own(tmp_path):
-    """Two generate runs on one machine, one one-thread worker each: the flock claims give
-    their workers different cores (pinning by worker index alone would put both on the first)."""
-    args = ["--limit", "2", "--categories", "cars", "--views", "3", "--seed", "6", "--workers", "1",
+def test_a_core_claimed_elsewhere_is_left_alone(tmp_path):
+    """A core another worker holds (another run on this machine) is skipped: the run's one
+    one-thread worker pins itself to a free core; with every core held it runs unpinned and
+    says so in its log, and the dataset is the same."""
+    cores = sorted(os.sched_getaffinity(0))
+    env = own_locks(tmp_path)
+    args = ["--limit", "1", "--categories", "cars", "--views", "2", "--seed", "6", "--workers", "1",
             "--threads", "1", *SMALL]
-    procs = [subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(tmp_path / name), *args],
-                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-             for name in ("a", "b")]
-    for proc in procs:
-        assert proc.wait(timeout=300) == 0, proc.stderr.read()
-    (a,), (b,) = worker_runs(tmp_path / "a").values(), worker_runs(tmp_path / "b").values()
-    assert len(a["cpus"]) == 1 and len(b["cpus"]) == 1 and a["cpus"] != b["cpus"], (a, b)
+    first = hold_core(env, cores[0])
+    try:
+        run_cli("generate", tmp_path / "a", *args, check=0, env=env)
+        (a,) = worker_runs(tmp_path / "a").values()
+        assert a["cpus"] == {cores[1]}, a
+        others = [hold_core(env, c) for c in cores[1:]]
+        run_cli("generate", tmp_path / "b", *args, check=0, env=env)
+        (b,) = worker_runs(tmp_path / "b").values()
+        assert b["cpus"] == set(cores), b
+        assert "running unpinned" in (tmp_path / "b" / ".logs" / "worker0.log").read_text()
+        for f in others:
+            f.close()
+    finally:
+        first.close()
     same_dataset(tmp_path / "a", tmp_path / "b")
 
 
@@ -230,7 +259,9 @@ def test_devices_on_a_cpu_only_machine(single, tmp_path):
     run_cli("generate", out, *ARGS, "--device", "auto", check=0)
     timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
     assert {t["device"] for t in timings} == {"cpu"} and len(timings) == 4
-    assert len({t["pid"] for t in timings}) == min(2, len(os.sched_getaffinity(0)))  # auto: workers per core
+    from shapenetcoco.executors import auto_workers
+
+    assert len({t["pid"] for t in timings}) == auto_workers(4)  # auto: a worker per core, at most per instance
 
     def data_files(folder: Path) -> dict:  # job files record the device asked for; the data must not differ
         return {r["model_id"]: {k: v for k, v in r["files"].items() if not k.startswith("jobs/")}
