@@ -77,6 +77,19 @@ def test_ray_executor_matches_local(single, tmp_path, ray_cluster):
         assert len(pinned) == 2 and all(len(c) == 1 for c in pinned) and pinned[0] != pinned[1], pinned
 
 
+def test_ray_device_auto_without_gpus_renders_on_cpus(single, tmp_path, ray_cluster):
+    """--device auto asks Ray for GPU actors only where the cluster has GPUs: on this GPU-less
+    cluster the actors render on their CPUs (an actor waiting for a GPU would hang the run)."""
+    if ray_cluster.cluster_resources().get("GPU"):
+        pytest.skip("this Ray cluster has GPUs: the GPU-less behaviour is not what it shows")
+    out = tmp_path / "ray_auto"
+    result = ray_generate(out, ["--device", "auto"])
+    assert result.exit_code == 0, result.output
+    timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
+    assert {t["device"] for t in timings} == {"cpu"}
+    assert (out / "manifest.jsonl").read_bytes() != b"" and len(instances(out)) == len(instances(single))
+
+
 def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
     out = tmp_path / "ray_killed"
     killed = []
