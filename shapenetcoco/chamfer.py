@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from . import contract
+
 
 class PointsError(ValueError):
     """A path that holds no usable point set."""
@@ -65,9 +67,8 @@ def view_points(layers_exr: Path) -> np.ndarray:
 
     ch = read_channels(layers_exr)
     out = []
-    for layer in ("00", "01"):
-        mask = ch[f"mask_{layer}.Y"] > 0.5
-        out.append(np.stack([ch[f"nocs_{layer}.{c}"][mask] for c in "RGB"], axis=-1))
+    for nocs, mask in ((contract.EXR_NOCS_00, contract.EXR_MASK_00), (contract.EXR_NOCS_01, contract.EXR_MASK_01)):
+        out.append(contract.stack(ch, nocs)[contract.channel(ch, mask) > 0.5])
     return np.concatenate(out).astype(np.float64)
 
 
@@ -76,7 +77,7 @@ def png_points(png: Path) -> np.ndarray:
     from PIL import Image
 
     img = np.asarray(Image.open(png).convert("RGB"))
-    mask = (img != 255).any(axis=-1)
+    mask = (img != contract.WHITE).any(axis=-1)
     return img[mask].astype(np.float64) / 255.0
 
 
@@ -85,7 +86,8 @@ def points_from(path: Path) -> np.ndarray:
     folder (the union of both layers over all its views)."""
     path = Path(path)
     if path.is_dir():
-        views = sorted(path.glob("frame_*_Layers.exr"))
+        views = [contract.frame_path(path, i, contract.LAYERS)
+                 for i in contract.view_indices(path, contract.LAYERS.suffix)]
         if not views:
             raise PointsError(f"{path} holds no frame_*_Layers.exr (not an instance folder)")
         return np.concatenate([view_points(v) for v in views])

@@ -1,9 +1,8 @@
 """Turn a worker's raw renders into the per-view files of the data contract.
 
 Inputs per view (``raw_dir``): ``rgb_<4-digit view>.exr`` (premultiplied linear RGBA) and
-``peel_<4-digit view>.exr`` (AOVs, see ``blender_scripts/worker.py``). Outputs (README
-"Data format"): Color_00/Color_01/NOXRayTL_00/NOXRayTL_01 PNGs, Layers.exr and
-CameraPose.json.
+``peel_<4-digit view>.exr`` (AOVs, see ``blender_scripts/worker.py``). Outputs: the
+``contract.VIEW_FILES`` of the view.
 """
 
 from __future__ import annotations
@@ -15,10 +14,11 @@ import numpy as np
 from PIL import Image
 
 from . import cameras
+from . import contract
+from .colour import linear_to_srgb
 from .io import exr
-from .sources.backgrounds import linear_to_srgb
 
-WHITE = 255
+WHITE = contract.WHITE
 
 
 class EmptyView(ValueError):
@@ -37,10 +37,6 @@ def nocs_png(nocs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def stack(channels: dict, name: str) -> np.ndarray:
-    return np.stack([channels[f"{name}.{c}"] for c in "RGB"], axis=-1)
-
-
 def read_view(raw_dir: Path, index: int, layers: int) -> dict:
     """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count."""
     peel = exr.read_channels(raw_dir / f"peel_{index:04d}.exr")
@@ -56,16 +52,16 @@ def read_view(raw_dir: Path, index: int, layers: int) -> dict:
     maps = {
         "hits": hits,
         "mask": mask,
-        "nocs_00": np.where(mask[..., None], stack(peel, "nocs_0"), 0.0).astype(np.float32),
+        "nocs_00": np.where(mask[..., None], contract.stack(peel, "nocs_0"), 0.0).astype(np.float32),
         "depth_00": np.where(mask, peel["depth_0.X"], 0.0).astype(np.float32),
-        "nocs_01": np.where(mask[..., None], stack(peel, "nocs_last"), 0.0).astype(np.float32),
+        "nocs_01": np.where(mask[..., None], contract.stack(peel, "nocs_last"), 0.0).astype(np.float32),
         "depth_01": np.where(mask, peel["depth_last.X"], 0.0).astype(np.float32),
-        "peel_01": np.where(mask[..., None], stack(peel, "albedo_last"), 0.0).astype(np.float32),
+        "peel_01": np.where(mask[..., None], contract.stack(peel, "albedo_last"), 0.0).astype(np.float32),
         "rgb": np.stack([rgb[c] for c in "RGB"], axis=-1),
         "alpha": rgb["A"],
     }
     for k in range(layers):
-        maps[f"nocs_k{k}"] = np.where((hits > k)[..., None], stack(peel, f"nocs_{k}"), 0.0).astype(np.float32)
+        maps[f"nocs_k{k}"] = np.where((hits > k)[..., None], contract.stack(peel, f"nocs_{k}"), 0.0).astype(np.float32)
         maps[f"depth_k{k}"] = np.where(hits > k, peel[f"depth_{k}.X"], 0.0).astype(np.float32)
     return maps
 
@@ -99,7 +95,7 @@ def save_png(path: Path, array: np.ndarray) -> None:
 
 def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
                background: np.ndarray | None, half: bool = False, all_layers: bool = False) -> list[Path]:
-    """Write the six files of one view into ``out_dir``; returns their paths."""
+    """Write the ``contract.VIEW_FILES`` of one view into ``out_dir``; returns their paths."""
     index = view["index"]
     layers = int(job["render"]["layers"])
     width, height = job["render"]["width"], job["render"]["height"]
@@ -108,29 +104,27 @@ def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
     if not mask.any():
         raise EmptyView(f"view {index}: the object is not in the image (empty mask); check the camera "
                         "distance and intrinsics, or the mesh's scale")
-    stem = out_dir / f"frame_{index:08d}_"
-    paths = [Path(f"{stem}{name}") for name in
-             ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",
-              "CameraPose.json")]
-    save_png(paths[0], composite(maps["rgb"], maps["alpha"], background))
+    paths = {f: contract.frame_path(out_dir, index, f) for f in contract.VIEW_FILES}
+    save_png(paths[contract.COLOR_00], composite(maps["rgb"], maps["alpha"], background))
     peel = to_uint8(linear_to_srgb(np.clip(maps["peel_01"], 0.0, 1.0)))
     peel[~mask] = WHITE
-    save_png(paths[1], peel)
-    save_png(paths[2], nocs_png(maps["nocs_00"], mask))
-    save_png(paths[3], nocs_png(maps["nocs_01"], mask))
-    channels = {"hits.Y": maps["hits"].astype(np.float32),
-                "mask_00.Y": mask.astype(np.float32), "mask_01.Y": mask.astype(np.float32),
-                "depth_00.Z": maps["depth_00"], "depth_01.Z": maps["depth_01"]}
-    for c, name in enumerate("RGB"):
-        channels[f"nocs_00.{name}"] = maps["nocs_00"][..., c]
-        channels[f"nocs_01.{name}"] = maps["nocs_01"][..., c]
-        channels[f"peel_01.{name}"] = maps["peel_01"][..., c]
+    save_png(paths[contract.COLOR_01], peel)
+    save_png(paths[contract.NOCS_00], nocs_png(maps["nocs_00"], mask))
+    save_png(paths[contract.NOCS_01], nocs_png(maps["nocs_01"], mask))
+    layers_maps = {contract.EXR_HITS: maps["hits"].astype(np.float32),
+                   contract.EXR_MASK_00: mask.astype(np.float32), contract.EXR_MASK_01: mask.astype(np.float32),
+                   contract.EXR_DEPTH_00: maps["depth_00"], contract.EXR_DEPTH_01: maps["depth_01"],
+                   contract.EXR_NOCS_00: maps["nocs_00"], contract.EXR_NOCS_01: maps["nocs_01"], contract.EXR_PEEL_01: maps["peel_01"]}
     if all_layers:
         for k in range(layers):
-            channels[f"depth_k{k}.Z"] = maps[f"depth_k{k}"]
-            for c, name in enumerate("RGB"):
-                channels[f"nocs_k{k}.{name}"] = maps[f"nocs_k{k}"][..., c]
-    exr.write_channels(paths[4], channels, half=half)
+            nocs_k, depth_k = contract.peel_layers(k)
+            layers_maps[depth_k] = maps[f"depth_k{k}"]
+            layers_maps[nocs_k] = maps[f"nocs_k{k}"]
+    channels = {}
+    for layer, array in layers_maps.items():
+        channels.update(contract.unstack(layer, array))
+    exr.write_channels(paths[contract.LAYERS], channels, half=half)
     pose = camera_pose(view, width, height, job["nocs"], meta)
-    paths[5].write_text(json.dumps(pose, indent=1, sort_keys=True))
+    paths[contract.CAMERA].write_text(json.dumps(pose, indent=1, sort_keys=True))
+    paths = list(paths.values())
     return paths

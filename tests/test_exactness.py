@@ -125,7 +125,7 @@ def test_nocs_of_vertices_and_range(procedural_dataset):
 
 
 def test_pngs_equal_quantised_exr(procedural_dataset):
-    from shapenetcoco.sources.backgrounds import linear_to_srgb
+    from shapenetcoco.colour import linear_to_srgb
 
     record = instances(procedural_dataset)[0]
     folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]

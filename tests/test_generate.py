@@ -19,7 +19,8 @@ from scipy import ndimage
 
 from conftest import ROOT, SMALL, instances, run_cli
 from shapenetcoco.io.exr import read_channels
-from shapenetcoco.sources.backgrounds import linear_to_srgb, open_source
+from shapenetcoco.colour import linear_to_srgb
+from shapenetcoco.sources.backgrounds import open_source
 
 CONTRACT = ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",
             "CameraPose.json")

@@ -40,6 +40,19 @@ def read_channels(path: str | os.PathLike, strip_prefix: str = "ViewLayer.") -> 
     return out
 
 
+def read_part_channels(path: str | os.PathLike, part: int = 0) -> dict[str, np.ndarray]:
+    """The channels of one part (default the first) as ``name -> (H, W) float32``, names as stored.
+
+    Raises :class:`ExrError` (with the underlying exception as ``__cause__``) when the file cannot be read.
+    """
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            return {name: np.asarray(channel.pixels, dtype=np.float32)
+                    for name, channel in f.parts[part].channels.items()}
+    except Exception as exc:
+        raise ExrError(f"cannot read EXR {path}: {exc}") from exc
+
+
 def write_channels(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool = False,
                    compression: str = "zip") -> None:
     """Write ``name -> (H, W)`` arrays as one scanline part, float32 or half, lossless."""
@@ -48,3 +61,9 @@ def write_channels(path: str | os.PathLike, channels: dict[str, np.ndarray], hal
     header = {"compression": COMPRESSION[compression], "type": OpenEXR.scanlineimage}
     with OpenEXR.File(header, data) as f:
         f.write(str(Path(path)))
+
+
+def write_grey_rgb(path: str | os.PathLike, values: np.ndarray) -> None:
+    """(H, W) values as an uncompressed float32 RGB EXR with R = G = B: a data image that
+    Blender loads quickly (e.g. the worker's per-pixel hit-count texture)."""
+    write_channels(path, {"R": values, "G": values, "B": values}, compression="none")

@@ -27,6 +27,8 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
+from .. import contract
+from ..colour import linear_to_srgb
 from ..io.exr import read_channels
 
 NOCS_00 = slice(0, 3)
@@ -65,7 +67,7 @@ def list_instances(root: str | Path, split: str, category: str | None = None) ->
     """Instances of ``splits/<split>.txt`` whose folder exists, of one category (name or
     synset) or all; in the split file's order."""
     root = Path(root)
-    split_file = root / "splits" / f"{split}.txt"
+    split_file = root / contract.split_list_rel(split)
     if not split_file.is_file():
         raise FileNotFoundError(f"{split_file} not found (not a dataset folder?)")
     synset = resolve_synset(category)
@@ -77,10 +79,10 @@ def list_instances(root: str | Path, split: str, category: str | None = None) ->
         syn, mid = line.split("/", 1)
         if synset is not None and syn != synset:
             continue
-        folder = root / split / syn / mid
+        folder = root / contract.instance_rel(split, line)
         if not folder.is_dir():
             continue
-        views = sorted(int(p.name.split("_")[1]) for p in folder.glob("frame_*_CameraPose.json"))
+        views = contract.view_indices(folder, contract.CAMERA.suffix)
         if views:
             out.append(Instance(split, syn, mid, folder, views))
     return out
@@ -109,22 +111,18 @@ def scale_intrinsics(K: np.ndarray, in_size: tuple[int, int], out_size: tuple[in
     return S @ K
 
 
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
-
-
 def _png(path: Path) -> np.ndarray:
     with Image.open(path) as im:
         return np.asarray(im.convert("RGB"))
 
 
-def frame(folder: Path, view: int, kind: str) -> Path:
-    return Path(folder) / f"frame_{view:08d}_{kind}"
+def frame(folder: Path, view: int, kind: contract.ViewFile | str) -> Path:
+    """The path of one view file (``contract.frame_path``)."""
+    return contract.frame_path(folder, view, kind)
 
 
 def read_camera(folder: Path, view: int) -> dict:
-    return json.loads(frame(folder, view, "CameraPose.json").read_text())
+    return json.loads(frame(folder, view, contract.CAMERA).read_text())
 
 
 def load_view(folder: str | Path, view: int, size: tuple[int, int] | None = None,
@@ -136,23 +134,24 @@ def load_view(folder: str | Path, view: int, size: tuple[int, int] | None = None
         raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
     folder = Path(folder)
     cam = read_camera(folder, view)
-    rgb = _png(frame(folder, view, "Color_00.png"))
+    rgb = _png(frame(folder, view, contract.COLOR_00))
     native = (rgb.shape[1], rgb.shape[0])
     target = np.zeros(native[::-1] + (TARGET_CHANNELS,), dtype=np.float32)
     if source == "exr":
-        ch = read_channels(frame(folder, view, "Layers.exr"))
-        for layer, nocs, mask in (("00", NOCS_00, MASK_00), ("01", NOCS_01, MASK_01)):
-            target[..., nocs] = np.stack([ch[f"nocs_{layer}.{c}"] for c in "RGB"], axis=-1)
-            target[..., mask] = (ch[f"mask_{layer}.Y"] > 0.5).astype(np.float32)
+        ch = read_channels(frame(folder, view, contract.LAYERS))
+        for exr_nocs, exr_mask, nocs, mask in ((contract.EXR_NOCS_00, contract.EXR_MASK_00, NOCS_00, MASK_00),
+                                               (contract.EXR_NOCS_01, contract.EXR_MASK_01, NOCS_01, MASK_01)):
+            target[..., nocs] = contract.stack(ch, exr_nocs)
+            target[..., mask] = (contract.channel(ch, exr_mask) > 0.5).astype(np.float32)
         m = target[..., MASK_01:MASK_01 + 1]
-        target[..., PEEL] = linear_to_srgb(np.stack([ch[f"peel_01.{c}"] for c in "RGB"], axis=-1)) * m
+        target[..., PEEL] = linear_to_srgb(np.clip(contract.stack(ch, contract.EXR_PEEL_01), 0.0, 1.0)) * m
     else:
-        for layer, nocs, mask in (("00", NOCS_00, MASK_00), ("01", NOCS_01, MASK_01)):
-            img = _png(frame(folder, view, f"NOXRayTL_{layer}.png"))
-            fg = (img != 255).any(axis=-1)
+        for png, nocs, mask in ((contract.NOCS_00, NOCS_00, MASK_00), (contract.NOCS_01, NOCS_01, MASK_01)):
+            img = _png(frame(folder, view, png))
+            fg = (img != contract.WHITE).any(axis=-1)
             target[..., nocs] = img.astype(np.float32) / 255.0 * fg[..., None]
             target[..., mask] = fg
-        peel = _png(frame(folder, view, "Color_01.png")).astype(np.float32) / 255.0
+        peel = _png(frame(folder, view, contract.COLOR_01)).astype(np.float32) / 255.0
         target[..., PEEL] = peel * target[..., MASK_01:MASK_01 + 1]
     target[..., NOCS_00] *= target[..., MASK_00:MASK_00 + 1]
     target[..., NOCS_01] *= target[..., MASK_01:MASK_01 + 1]

@@ -1,24 +1,23 @@
 """Find and read instances and datasets for previews; every failure names its file.
 
-An instance folder holds ``frame_<8-digit view>_{Color_00,Color_01,NOXRayTL_00,NOXRayTL_01}.png``,
-``_Layers.exr`` and ``_CameraPose.json`` per view; a dataset folder holds
+An instance folder holds the ``contract.VIEW_FILES`` of each view; a dataset folder holds
 ``dataset.json`` and / or ``manifest.jsonl``.
 """
 
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-FRAME_RE = re.compile(r"^frame_(\d{8})_(.+)$")
-PNG_TYPES = ("Color_00", "Color_01", "NOXRayTL_00", "NOXRayTL_01")
-VIEW_FILES = tuple(f"{t}.png" for t in PNG_TYPES) + ("Layers.exr", "CameraPose.json")
-EXR_CHANNELS = ("nocs_00.R", "nocs_00.G", "nocs_00.B", "nocs_01.R", "nocs_01.G", "nocs_01.B",
-                "mask_00.Y", "mask_01.Y", "depth_00.Z", "depth_01.Z", "hits.Y")
+from .. import contract
+from ..contract import frame_name
+
+# what a preview draws (peel_01 comes from Color_01.png)
+EXR_CHANNELS = tuple(c for layer in contract.EXR_LAYERS if layer is not contract.EXR_PEEL_01
+                     for c in layer.channel_names)
 
 
 class PreviewError(Exception):
@@ -33,18 +32,9 @@ def usage(message: str) -> PreviewError:
     return PreviewError(message, code=2)
 
 
-def frame_name(index: int, kind: str) -> str:
-    return f"frame_{index:08d}_{kind}"
-
-
 def view_indices(folder: Path) -> list[int]:
     """Sorted indices of every view that has at least one ``frame_<8-digit view>_*`` file in ``folder``."""
-    found = set()
-    for p in folder.iterdir():
-        m = FRAME_RE.match(p.name)
-        if m:
-            found.add(int(m.group(1)))
-    return sorted(found)
+    return contract.view_indices(folder)
 
 
 def kind_of(path: Path) -> str:
@@ -59,7 +49,7 @@ def kind_of(path: Path) -> str:
             return "instance"
     except OSError as exc:
         raise usage(f"PATH: cannot list {path}: {exc}") from None
-    if (path / "dataset.json").exists() or (path / "manifest.jsonl").exists():
+    if (path / contract.DATASET_JSON).exists() or (path / contract.MANIFEST).exists():
         return "dataset"
     raise usage(f"PATH: {path} is neither an instance folder (frame_<8-digit view>_* files) "
                 "nor a dataset folder (dataset.json / manifest.jsonl)")
@@ -151,7 +141,7 @@ class Instance:
 
     @property
     def key(self) -> str:
-        return f"{self.synset}/{self.model_id}"
+        return contract.instance_key(self.synset, self.model_id)
 
 
 def category_of(synset: str) -> str:
@@ -170,22 +160,22 @@ def find_instance(path: Path, dataset: Path | None = None, record: dict | None =
     if not views:
         raise PreviewError(f"{path}: no frame_<8-digit view>_* files")
     for v in views:
-        for kind in VIEW_FILES:
+        for kind in contract.VIEW_SUFFIXES:
             f = path / frame_name(v, kind)
             if not f.is_file():
                 raise PreviewError(f"{f}: missing file (view {v} of {path})")
     root = dataset
     if root is None:
         cand = path.parent.parent.parent
-        if (cand / "dataset.json").is_file() or (cand / "manifest.jsonl").is_file():
+        if (cand / contract.DATASET_JSON).is_file() or (cand / contract.MANIFEST).is_file():
             root = cand
     seed = variant = None
     if root is not None and record is None:
-        for r in read_manifest(root / "manifest.jsonl"):
+        for r in read_manifest(root / contract.MANIFEST):
             if r.get("synset") == path.parent.name and r.get("model_id") == path.name:
                 record = r
-    if root is not None and (root / "dataset.json").is_file():
-        meta = read_json(root / "dataset.json")
+    if root is not None and (root / contract.DATASET_JSON).is_file():
+        meta = read_json(root / contract.DATASET_JSON)
         seed, variant = meta.get("seed"), meta.get("variant")
     record = record or {}
     synset = record.get("synset", path.parent.name)
@@ -209,29 +199,30 @@ class View:
 
     @property
     def mask(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.exr["mask_00.Y"] > 0.5, self.exr["mask_01.Y"] > 0.5
+        return (contract.channel(self.exr, contract.EXR_MASK_00) > 0.5,
+                contract.channel(self.exr, contract.EXR_MASK_01) > 0.5)
 
     def nocs(self, layer: str) -> np.ndarray:
         """(H, W, 3) float32 NOCS of layer '00' or '01' (0 on the background)."""
-        return np.stack([self.exr[f"nocs_{layer}.{c}"] for c in "RGB"], axis=-1)
+        return contract.stack(self.exr, {"00": contract.EXR_NOCS_00, "01": contract.EXR_NOCS_01}[layer])
 
 
 def load_view(folder: Path, index: int) -> View:
-    camera = read_json(folder / frame_name(index, "CameraPose.json"))
-    pngs = [read_png(folder / frame_name(index, f"{t}.png")) for t in PNG_TYPES]
-    exr_path = folder / frame_name(index, "Layers.exr")
+    camera = read_json(contract.frame_path(folder, index, contract.CAMERA))
+    pngs = [read_png(contract.frame_path(folder, index, f)) for f in contract.PNG_FILES]
+    exr_path = contract.frame_path(folder, index, contract.LAYERS)
     exr = read_exr(exr_path)
-    shape = exr["mask_00.Y"].shape
-    for t, img in zip(PNG_TYPES, pngs):
+    shape = contract.channel(exr, contract.EXR_MASK_00).shape
+    for f, img in zip(contract.PNG_FILES, pngs):
         if img.shape[:2] != shape:
-            raise PreviewError(f"{folder / frame_name(index, t + '.png')}: size {img.shape[1]}x{img.shape[0]} "
+            raise PreviewError(f"{contract.frame_path(folder, index, f)}: size {img.shape[1]}x{img.shape[0]} "
                                f"differs from {exr_path.name} ({shape[1]}x{shape[0]})")
     return View(index, camera, *pngs, exr)
 
 
 def coverage(nocs_png: np.ndarray) -> float:
     """Fraction of pixels the object covers in an 8-bit NOCS map (not pure white)."""
-    return float((nocs_png != 255).any(axis=-1).mean())
+    return float((nocs_png != contract.WHITE).any(axis=-1).mean())
 
 
 @dataclass
@@ -241,16 +232,16 @@ class Dataset:
     records: list[dict]
 
     def instance_path(self, record: dict) -> Path:
-        return self.path / record["split"] / record["synset"] / record["model_id"]
+        return self.path / contract.instance_rel(record["split"], contract.record_key(record))
 
 
 def load_dataset(path: Path) -> Dataset:
     path = Path(path)
-    meta = read_json(path / "dataset.json") if (path / "dataset.json").exists() else {}
-    records = read_manifest(path / "manifest.jsonl")
+    meta = read_json(path / contract.DATASET_JSON) if (path / contract.DATASET_JSON).exists() else {}
+    records = read_manifest(path / contract.MANIFEST)
     if not records:
-        raise PreviewError(f"{path / 'manifest.jsonl'}: no instances listed"
-                           + ("" if (path / "manifest.jsonl").exists() else " (missing file)"))
+        raise PreviewError(f"{path / contract.MANIFEST}: no instances listed"
+                           + ("" if (path / contract.MANIFEST).exists() else " (missing file)"))
     seen, unique = set(), []
     for r in records:  # a resumed run may list an instance twice; the last line wins
         key = (r["synset"], r["model_id"])

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
+from .. import contract
 from . import draw as dr
 from .data import Dataset, Instance, PreviewError, coverage, find_instance, frame_name, load_view, read_png
 from .points import VIEWPOINTS, Cloud, completeness, render, view_cloud, voxel_ids
@@ -22,13 +23,14 @@ FONT = 14        # labels
 SMALL = 12       # scale bar numbers, legends
 TITLE = 20
 HEADER_EVERY = 10  # repeat the column header every N view rows
+GRID_SOURCES = (contract.COLOR_00.suffix, contract.NOCS_00.suffix, contract.NOCS_01.suffix)
 
 # (name, label lines, source file type or EXR channel, kind)
 COLUMNS = (
-    ("rgb", ("RGB", "Color_00"), "Color_00.png", "photo"),
-    ("nocs_00", ("NOCS 00", "first hit"), "NOXRayTL_00.png", "map"),
-    ("nocs_01", ("X-NOCS 01", "last hit"), "NOXRayTL_01.png", "map"),
-    ("peel_01", ("peeled colour", "Color_01"), "Color_01.png", "photo"),
+    ("rgb", ("RGB", "Color_00"), contract.COLOR_00.suffix, "photo"),
+    ("nocs_00", ("NOCS 00", "first hit"), contract.NOCS_00.suffix, "map"),
+    ("nocs_01", ("X-NOCS 01", "last hit"), contract.NOCS_01.suffix, "map"),
+    ("peel_01", ("peeled colour", "Color_01"), contract.COLOR_01.suffix, "photo"),
     ("mask_00", ("mask 00", "white = object"), "Layers.exr:mask_00.Y", "map"),
     ("mask_01", ("mask 01", "white = object"), "Layers.exr:mask_01.Y", "map"),
     ("depth_00", ("depth 00", "model units"), "Layers.exr:depth_00.Z", "map"),
@@ -151,7 +153,7 @@ def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width:
             dims = shape
             tw, th = tile_size(shape[1], shape[0], tile_width)
         elif shape != dims:
-            raise PreviewError(f"{instance.path / frame_name(index, 'Color_00.png')}: size {shape[1]}x{shape[0]} "
+            raise PreviewError(f"{instance.path / frame_name(index, contract.COLOR_00.suffix)}: size {shape[1]}x{shape[0]} "
                                f"differs from view {instance.views[0]} ({dims[1]}x{dims[0]})")
         clouds.append(view_cloud(view))
         dist = view.camera.get("distance_normalised", view.camera.get("distance"))
@@ -330,9 +332,9 @@ def dataset_grid(dataset: Dataset, n: int = 16, seed: int = 0, tile_width: int =
     for r in cov_records:
         folder = dataset.instance_path(r)
         if not folder.is_dir():
-            raise PreviewError(f"{folder}: missing instance folder (listed in {dataset.path / 'manifest.jsonl'})")
+            raise PreviewError(f"{folder}: missing instance folder (listed in {dataset.path / contract.MANIFEST})")
         for v in find_instance(folder, dataset.path, r).views:
-            values.append(coverage(read_png(folder / frame_name(v, "NOXRayTL_00.png"))))
+            values.append(coverage(read_png(folder / frame_name(v, contract.NOCS_00.suffix))))
     values = np.asarray(values)
 
     # cells
@@ -341,7 +343,7 @@ def dataset_grid(dataset: Dataset, n: int = 16, seed: int = 0, tile_width: int =
     for r in chosen:
         inst = find_instance(dataset.instance_path(r), dataset.path, r)
         v = int(inst.views[int(rng.integers(len(inst.views)))])
-        imgs = [read_png(inst.path / frame_name(v, t)) for t in ("Color_00.png", "NOXRayTL_00.png", "NOXRayTL_01.png")]
+        imgs = [read_png(inst.path / frame_name(v, t)) for t in GRID_SOURCES]
         dims = dims or imgs[0].shape[:2]
         cells.append((inst, v, imgs))
     height, width = dims
@@ -438,7 +440,7 @@ def dataset_grid(dataset: Dataset, n: int = 16, seed: int = 0, tile_width: int =
     y = box[3] + 8
 
     names = ("rgb", "nocs_00", "nocs_01")
-    sources = ("Color_00.png", "NOXRayTL_00.png", "NOXRayTL_01.png")
+    sources = GRID_SOURCES
     for k, (inst, v, imgs) in enumerate(cells):
         cx = MARGIN + (k % cols) * (cell_w + 2 * GAP)
         cy = y + (k // cols) * (cell_h + 2 * GAP)

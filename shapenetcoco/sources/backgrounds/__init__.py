@@ -1,0 +1,101 @@
+"""Background images behind the rendered views.
+
+Every rendered view is composited over a background.  The background is
+*decided* in the main process (:meth:`BackgroundSource.choose`, driven by a
+``numpy.random.Generator``), *recorded* per view as a small JSON-able spec,
+and *loaded* later, possibly in another process, as a linear-RGB float image
+of the render's size (:meth:`BackgroundSource.load`).
+
+Sources
+-------
+``PhotoFolder(root, coco_annotations=None, exclude_names=())``
+    Any folder (searched recursively) of ``.jpg .jpeg .png .bmp .webp`` photos,
+    e.g. a COCO ``train2017`` folder.  Optionally filtered with a COCO
+    ``instances_*.json`` to drop photos showing given categories.
+``BundledPanoramas()``
+    The eight CC0 equirectangular HDR panoramas shipped in the ``bpy`` wheel
+    (``<bpy>/<version>/datafiles/studiolights/world/*.exr``); a background is
+    a random perspective-ish crop near the horizon with a random exposure.
+``SkimagePhotos()``
+    The handful of colour photos shipped in scikit-image's wheel.
+``White()``
+    Plain white (the ShapeNetPlain variant).
+
+Conventions
+-----------
+* Images returned by :meth:`~BackgroundSource.load` are ``numpy.ndarray`` of
+  shape ``(height, width, 3)``, dtype ``float32``, **linear** RGB (Rec.709 /
+  sRGB primaries, no transfer function), values in ``[0, 1]``; row 0 is the
+  top of the image.
+* 8/16-bit photos are decoded with the exact piecewise sRGB EOTF
+  (:func:`srgb_to_linear`); resampling is done in linear light.
+* Crops are ``[x0, y0, x1, y1]`` in source pixels (floats, pixel-edge
+  coordinates: the full image is ``[0, 0, W, H]``) of the source image *as
+  displayed*, i.e. after its EXIF orientation is applied.
+* Neither this package nor ``shapenetcoco`` imports ``bpy`` or ``skimage``; their
+  data folders are found with :func:`importlib.util.find_spec`.
+
+Modules
+-------
+``base``
+    Constants, :class:`BackgroundError`, :class:`BackgroundSource` and the
+    crop / resampling helpers.
+``photos``, ``decode``, ``coco``
+    :class:`PhotoFolder` and :class:`SkimagePhotos`; photo decoding; COCO
+    annotation parsing.
+``panoramas``
+    :class:`BundledPanoramas` and :func:`find_bundled_panorama_dir`.
+``white``, ``factory``
+    :class:`White`; :func:`open_source`.
+
+The sRGB transfer functions live in :mod:`shapenetcoco.colour` and are
+re-exported here.
+"""
+
+from __future__ import annotations
+
+from ...colour import linear_to_srgb, srgb_to_linear
+from .base import (
+    JPEG_DRAFT_PIXELS,
+    MAX_PIXELS,
+    MIN_SIDE,
+    PANORAMA_EXPOSURE_RANGE,
+    PANORAMA_FOV_RANGE_DEG,
+    PANORAMA_HIGHLIGHT_CLIP,
+    PANORAMA_MEDIAN_RANGE,
+    PANORAMA_PITCH_RANGE_DEG,
+    PHOTO_EXTENSIONS,
+    PHOTO_SCALE_RANGE,
+    SKIMAGE_PHOTO_NAMES,
+    BackgroundError,
+    BackgroundSource,
+)
+from .factory import open_source
+from .panoramas import BundledPanoramas, find_bundled_panorama_dir
+from .photos import PhotoFolder, SkimagePhotos
+from .white import White
+
+
+__all__ = [
+    "BackgroundError",
+    "BackgroundSource",
+    "PhotoFolder",
+    "BundledPanoramas",
+    "SkimagePhotos",
+    "White",
+    "open_source",
+    "srgb_to_linear",
+    "linear_to_srgb",
+    "find_bundled_panorama_dir",
+    "PHOTO_EXTENSIONS",
+    "MAX_PIXELS",
+    "MIN_SIDE",
+    "JPEG_DRAFT_PIXELS",
+    "SKIMAGE_PHOTO_NAMES",
+    "PHOTO_SCALE_RANGE",
+    "PANORAMA_EXPOSURE_RANGE",
+    "PANORAMA_FOV_RANGE_DEG",
+    "PANORAMA_HIGHLIGHT_CLIP",
+    "PANORAMA_MEDIAN_RANGE",
+    "PANORAMA_PITCH_RANGE_DEG",
+]
