@@ -11,7 +11,9 @@ shaded Cycles render (RGB) and two peel renders (first layers + hit count,
 then the last hit), then compositing and writing in Python.
 
 Baseline: a new Blender process per view (import, scene, mesh import, BVH
-each time) and one peel render per layer until a layer is empty.
+each time) and one peel render per layer until a layer is empty (the job's
+``render.peel_mode: "per_layer"``; the worker then loads the benchmark-only
+``blender_scripts/baseline_peel.py``).
 
 Both paths must produce the same maps (checked). Printed: median seconds per
 view per phase over the views, and the ratio baseline / ours.
@@ -33,9 +35,9 @@ import trimesh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shapenetcoco import catalog, composite, meshprep, plan  # noqa: E402
+from shapenetcoco import composite, meshprep, options, plan  # noqa: E402
 from shapenetcoco.render import WorkerProcess  # noqa: E402
-from shapenetcoco.sources import procedural  # noqa: E402
+from shapenetcoco.settings import RenderSettings  # noqa: E402
 from shapenetcoco.sources.backgrounds import open_source  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
 
@@ -52,7 +54,7 @@ def big_mesh(path: Path, subdivisions: int) -> Path:
     return path
 
 
-def render(item: MeshItem, mesh, config: dict, work: Path, worker: WorkerProcess, peel_mode: str,
+def render(item: MeshItem, mesh, config: RenderSettings, work: Path, worker: WorkerProcess, peel_mode: str,
            per_view_process: bool, background) -> list[dict]:
     """Per-view timings {rgb, peel, composite_write, process} of one instance."""
     raw = work / f"raw_{peel_mode}"
@@ -135,14 +137,9 @@ def main() -> None:
         args.json.write_text(json.dumps(results, indent=1))
 
 
-def scaled_preset(width: int, height: int, views: int) -> dict:
+def scaled_preset(width: int, height: int, views: int) -> RenderSettings:
     """The coco preset at ``width`` x ``height`` (intrinsics scaled as ``generate`` does), seed 0."""
-    config = catalog.load_preset("coco")
-    scale = width / config["width"]
-    config.update(views=views, seed=0, width=width, height=height,
-                  fx=config["fx"] * scale, fy=config["fy"] * scale,
-                  cx=(config["cx"] + 0.5) * scale - 0.5, cy=(config["cy"] + 0.5) * scale - 0.5)
-    return config
+    return options.render_settings("coco", views=views, width=width, height=height, seed=0)
 
 
 def write_warmup(work: Path, mesh) -> Path:

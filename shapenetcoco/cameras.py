@@ -149,25 +149,25 @@ def sphere_fits(intr: Intrinsics, distance: float, radius: float, margin: float 
     return half * (1.0 + margin) <= min(intr.half_fov())
 
 
-def sample_view(rng: np.random.Generator, intr: Intrinsics, preset: dict, diagonal: float,
+def sample_view(rng: np.random.Generator, intr: Intrinsics, settings, diagonal: float,
                 centre: np.ndarray) -> dict:
-    """One random camera of a variant preset around a model.
+    """One random camera of a variant around a model.
 
-    ``preset`` keys: azimuth [lo, hi) and elevation [lo, hi) in degrees,
+    ``settings`` (``RenderSettings``): azimuth [lo, hi) and elevation [lo, hi) in degrees,
     distance [lo, hi) in units of the model's bounding-box diagonal, and
     jitter: the largest offset of the look-at point from the box centre, as a
     fraction of the room the bounding sphere leaves in the image (0 = centred).
     Returns the azimuth, elevation, distance (file units) and world_to_camera.
     """
-    az = float(rng.uniform(*preset["azimuth"]))
-    el = float(rng.uniform(*preset["elevation"]))
-    lo, hi = preset["distance"]
+    az = float(rng.uniform(*settings.azimuth))
+    el = float(rng.uniform(*settings.elevation))
+    lo, hi = settings.distance
     d_norm = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
     distance = d_norm * diagonal
     target = np.asarray(centre, dtype=np.float64).copy()
     eye = spherical_eye(target, az, el, distance)
     w2c = look_at(eye, target)
-    jitter = float(preset.get("jitter", 0.0))
+    jitter = float(settings.jitter)
     if jitter > 0:
         # shift the look-at point sideways, keeping the bounding sphere (radius diag/2) in frame
         room = min(intr.half_fov()) - math.asin(min(0.5 / d_norm, 1.0))
@@ -181,14 +181,15 @@ def sample_view(rng: np.random.Generator, intr: Intrinsics, preset: dict, diagon
 
 
 def lights_for_view(rng: np.random.Generator, w2c: np.ndarray, distance: float, diagonal: float,
-                    preset: dict) -> list[dict]:
+                    settings) -> list[dict]:
     """Area lights placed in the camera's frame (key above-left/right, fill, rim) with random
-    variation; returned in world coordinates as Blender matrices (light emits along its -Z)."""
+    variation (``settings``: a ``RenderSettings``' lights and light_variation); returned in
+    world coordinates as Blender matrices (light emits along its -Z)."""
     c2w = invert_rigid(w2c)
     centre_cam = np.array([0.0, 0.0, distance])
     specs = []
-    variation = float(preset.get("light_variation", 0.0))
-    for base in preset.get("lights", []):
+    variation = float(settings.light_variation)
+    for base in settings.lights:
         direction = np.asarray(base["direction"], dtype=np.float64)  # camera frame, from object to light
         direction = direction / np.linalg.norm(direction)
         if variation > 0:

@@ -6,45 +6,21 @@ before any work starts; a run where an instance failed exits 1.
 
 from __future__ import annotations
 
-import math
-import os
 import sys
 from pathlib import Path
 
 import click
 
-from . import __version__, catalog, splits
-from .sources import meshfolder, shapenet
-from .sources.items import MeshItem
+from . import __version__, contract, options, splits
+from .options import ArgError
 
 EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
 
 
-class ArgError(Exception):
-    def __init__(self, arg: str, message: str):
-        super().__init__(f"{arg}: {message}")
-
-
 def fail_usage(command: str, exc: Exception) -> None:
     click.echo(f"shapenetcoco {command}: error: {exc}", err=True)
     sys.exit(EXIT_USAGE)
-
-
-def parse_range(arg: str, text: str | None) -> list[float] | None:
-    if text is None:
-        return None
-    try:
-        values = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise ArgError(arg, f"expected 'LO,HI' or one number, got {text!r}") from None
-    if not all(math.isfinite(v) for v in values):
-        raise ArgError(arg, f"expected finite numbers, got {text!r}")
-    if len(values) == 1:
-        values = values * 2
-    if len(values) != 2 or values[0] > values[1]:
-        raise ArgError(arg, f"expected 'LO,HI' with LO <= HI, got {text!r}")
-    return values
 
 
 @click.group()
@@ -107,50 +83,37 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
-    from .executors import auto_workers, usable_cores
+    from .executors import make_executor
     from .generate import DatasetBusy, DatasetMismatch, Generator
+    from .sources.select import select
 
     try:
-        workers = parse_workers(workers_text)
-        config, items, split_of, background = resolve(
-            out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
-            focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-            coco_annotations, split_text, split_file, seed, timeout, half)
-        if memory_limit is not None:
-            if memory_limit < 256:
-                raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
-            config["memory_limit_mb"] = memory_limit
-        if threads is not None:
-            if not 1 <= threads <= 1024:
-                raise ArgError("--threads", f"must be between 1 and 1024, got {threads}")
-            config["threads"] = threads
-        gpu_list = parse_gpus(gpus)
+        workers = options.parse_workers(workers_text)
+        options.check_out(out)
+        settings = options.render_settings(variant, views, width, height, focal, cx, cy, samples, denoise,
+                                           distance, elevation, azimuth, layers, seed, half, engine)
+        run = options.run_options(out, timeout, memory_limit, threads, no_pin, device, gpus, executor,
+                                  ray_address, shard, progress=not no_progress)
+        chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed,
+                        backgrounds if backgrounds is not None else settings.background["kind"],
+                        coco_annotations, split_text, split_file)
+        for warning in chosen.warnings:
+            click.echo(warning, err=True)
         found_gpus = check_device(device) if device != "cpu" else 0
-        config.update(device=device, engine=engine, executor=executor)
-        if shard is not None:
-            index, count = parse_shard(shard)
+        items = chosen.items
+        if run.shard is not None:
+            index, count = run.shard
             items = [i for i in items if splits.shard_of(i.key, count) == index]
-            config["shard"] = [index, count]
-        check_executor(executor, ray_address)
-        gen = Generator(out, config, items, split_of, background, progress=not no_progress)
+        gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress)
+        settings = settings.replace(source=chosen.source, background=gen.background_description() or
+                                    {"kind": "white"}, split=chosen.split)
+        gen.settings = settings
         done = gen.prepare_out()
-        # runtime settings (not part of dataset.json), sized by the instances left to build
-        if workers is None and executor == "ray":  # auto: one one-thread actor per cluster CPU
-            config.setdefault("threads", 1)
-        elif workers is None:
-            if found_gpus > 1 and not gpu_list:  # auto: one worker on each GPU
-                gpu_list = visible_gpus(found_gpus)
-            workers = auto_workers(len([i for i in items if i.key not in done]), gpu_list,
-                                   gpu_render=found_gpus > 0, threads=config.get("threads"),
-                                   memory_limit_mb=config.get("memory_limit_mb"))
-        config["workers"] = workers
-        config["pin"] = not no_pin
-        config.setdefault("threads", max(1, usable_cores() // (workers or 1)))
-        runner = make_executor(executor, ray_address, workers, config, gpu_list)
-        config["pin_cores"] = getattr(runner, "pin_cores", None)  # None: each Ray actor decides
+        run = options.size_run(run, workers, len([i for i in items if i.key not in done]), found_gpus)
+        runner = make_executor(run, Path(out) / contract.LOGS_DIR)
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
-    summary = gen.run(workers=workers or 1, executor=runner)
+    summary = gen.run(runner, run)
     click.echo(summary.line(), err=True)
     if summary.stopped:
         click.echo(f"stopped: {summary.stopped}", err=True)
@@ -159,202 +122,11 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
                            if k in ("rgb", "peel", "peel_last", "write", "prepare", "setup"))
         click.echo(f"seconds per view: {phases}", err=True)
     for record in summary.failures[:10]:
-        click.echo(f"failed: {record['synset']}/{record['model_id']}: {record['reason']}", err=True)
+        click.echo(f"failed: {contract.record_key(record)}: {record['reason']}", err=True)
     if summary.failed:
-        click.echo(f"{summary.failed} instance(s) failed: see {out / 'failures.jsonl'}; "
+        click.echo(f"{summary.failed} instance(s) failed: see {out / contract.FAILURES}; "
                    "fix or remove them and run the same command again to retry", err=True)
     sys.exit(EXIT_STOPPED if summary.stopped else 1 if summary.failed else 0)
-
-
-def resolve(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
-            focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
-            coco_annotations, split_text, split_file, seed, timeout, half):
-    """Check every argument and build (config, items, split_of, background source)."""
-    from .sources import backgrounds as bgmod
-
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ArgError("OUT", f"{out} exists and is not a folder")
-    parent = out.resolve().parent
-    if not parent.is_dir():
-        raise ArgError("OUT", f"parent folder {parent} does not exist (create it first)")
-    target = out if out.exists() else parent
-    if not os.access(target, os.W_OK):
-        raise ArgError("OUT", f"{target} is not writable (read-only file system or permissions)")
-    for name in ("train", "val", "test", "splits", "sources", "jobs", ".partial", ".logs"):
-        if (out / name).exists() and not (out / name).is_dir():
-            raise ArgError("OUT", f"{out / name} is a file where generate keeps a folder; move it away")
-    for name in ("dataset.json", "manifest.jsonl", "failures.jsonl", ".lock"):
-        if (out / name).is_dir():
-            raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
-    if variant not in catalog.preset_names():
-        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
-    try:
-        preset = catalog.load_preset(variant)
-    except ValueError as exc:
-        raise ArgError("--variant", str(exc)) from None
-    config = dict(preset)
-    base_w, base_h = preset["width"], preset["height"]
-    if width is not None or height is not None:
-        width = width if width is not None else round(base_w * (height / base_h))
-        height = height if height is not None else round(base_h * (width / base_w))
-        if not (8 <= width <= 16384):
-            raise ArgError("--width", f"must be between 8 and 16384 pixels, got {width}")
-        if not (8 <= height <= 16384):
-            raise ArgError("--height", f"must be between 8 and 16384 pixels, got {height}")
-        scale = width / base_w
-        config.update(width=width, height=height, fx=preset["fx"] * scale, fy=preset["fy"] * scale,
-                      cx=(preset["cx"] + 0.5) * scale - 0.5, cy=(preset["cy"] + 0.5) * (height / base_h) - 0.5)
-    for arg, value in (("--focal", focal), ("--cx", cx), ("--cy", cy), ("--timeout", timeout)):
-        if value is not None and not math.isfinite(value):
-            raise ArgError(arg, f"must be a finite number, got {value}")
-    if focal is not None:
-        if not focal >= 1:
-            raise ArgError("--focal", f"must be at least 1 pixel, got {focal}")
-        config.update(fx=focal, fy=focal)
-    if cx is not None:
-        config["cx"] = cx
-    if cy is not None:
-        config["cy"] = cy
-    if not (-0.5 <= config["cx"] <= config["width"] - 0.5):
-        raise ArgError("--cx", f"principal point {config['cx']} is outside the image")
-    if not (-0.5 <= config["cy"] <= config["height"] - 0.5):
-        raise ArgError("--cy", f"principal point {config['cy']} is outside the image")
-    if views is not None:
-        if not (1 <= views <= 10000):
-            raise ArgError("--views", f"must be between 1 and 10000, got {views}")
-        config["views"] = views
-    if samples is not None:
-        if not (1 <= samples <= 65536):
-            raise ArgError("--samples", f"must be between 1 and 65536, got {samples}")
-        config["samples"] = samples
-    if denoise is not None:
-        config["denoise"] = denoise
-    if layers is not None:
-        if not (1 <= layers <= 64):
-            raise ArgError("--layers", f"must be between 1 and 64, got {layers}")
-        config["layers"] = layers
-    for arg, text, key in (("--distance", distance, "distance"), ("--elevation", elevation, "elevation"),
-                           ("--azimuth", azimuth, "azimuth")):
-        value = parse_range(arg, text)
-        if value is not None:
-            config[key] = value
-    if config["distance"][0] <= 0.5:
-        raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object)")
-    if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
-        raise ArgError("--elevation", "must lie within [-90, 90] degrees")
-    if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
-        raise ArgError("--azimuth", "must lie within [-360, 360] degrees")
-    if not timeout > 0:
-        raise ArgError("--timeout", f"must be > 0 seconds, got {timeout}")
-    if limit is not None and limit < 1:
-        raise ArgError("--limit", f"must be >= 1, got {limit}")
-
-    try:
-        fractions = splits.parse_fractions(split_text)
-    except splits.SplitError as exc:
-        raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
-
-    # sources
-    if shapenet_dir is not None and mesh_dir is not None:
-        raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
-    items: list[MeshItem] = []
-    source_desc: dict
-    if mesh_dir is not None:
-        if not Path(mesh_dir).is_dir():
-            raise ArgError("--meshes", f"{mesh_dir} is not a folder")
-        if not category:
-            raise ArgError("--category", "required with --meshes (e.g. --category chairs)")
-        try:
-            cat = catalog.resolve_category(category)
-        except ValueError as exc:
-            raise ArgError("--category", str(exc)) from None
-        items = meshfolder.list_models(Path(mesh_dir), cat, limit)
-        if not items:
-            raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
-        cats = [cat]
-        source_desc = {"kind": "meshes", "root": str(Path(mesh_dir).resolve()), "category": cat.name}
-    else:
-        try:
-            cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
-        except ValueError as exc:
-            raise ArgError("--categories", str(exc)) from None
-        cats = list({c.synset: c for c in cats}.values())  # "cars,car" is one category
-        if not cats:
-            raise ArgError("--categories", "no category given")
-        if shapenet_dir is not None:
-            if not Path(shapenet_dir).is_dir():
-                raise ArgError("--shapenet", f"{shapenet_dir} is not a folder")
-            try:
-                version = shapenet.detect_version(Path(shapenet_dir), [c.synset for c in cats])
-            except ValueError as exc:
-                raise ArgError("--shapenet", str(exc)) from None
-            for cat in cats:
-                items += shapenet.list_models(Path(shapenet_dir), cat, limit)
-            source_desc = {"kind": "shapenet", "root": str(Path(shapenet_dir).resolve()), "version": version}
-        else:
-            known = catalog.procedural_names()
-            for cat in cats:
-                if cat.name not in known:
-                    raise ArgError("--categories", f"the embedded default has only {', '.join(known)}; "
-                                   f"use --shapenet or --meshes for {cat.name}")
-            from .sources import procedural
-            n = limit if limit is not None else 4
-            for cat in cats:
-                for index in range(n):
-                    items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
-                                          procedural=(cat.name, index, seed)))
-            source_desc = {"kind": "procedural"}
-
-    # backgrounds
-    kind = backgrounds if backgrounds is not None else config["background"]
-    if coco_annotations is not None and not Path(coco_annotations).is_file():
-        raise ArgError("--coco-annotations", f"{coco_annotations} is not a file")
-    if kind not in ("panoramas", "skimage", "white") and not Path(kind).is_dir():
-        raise ArgError("--backgrounds", f"{kind} is not a folder (or panoramas, skimage, white)")
-    if coco_annotations is not None and kind in ("panoramas", "skimage", "white"):
-        raise ArgError("--coco-annotations", "needs --backgrounds with a COCO images folder")
-    background: object = None
-    try:
-        if coco_annotations is not None:  # each category avoids the photos that show it
-            background = {c.name: bgmod.open_source(kind, coco_annotations=coco_annotations,
-                                                    exclude_names=c.coco_names) for c in cats}
-        elif kind != "white":
-            background = bgmod.open_source(kind)
-    except bgmod.BackgroundError as exc:
-        raise ArgError("--backgrounds", str(exc)) from None
-
-    # splits
-    keys = [i.key for i in items]
-    if split_file is not None:
-        if not Path(split_file).is_file():
-            raise ArgError("--split-file", f"{split_file} is not a file")
-        try:
-            mapping = splits.read_split_file(Path(split_file))
-        except (splits.SplitError, UnicodeDecodeError) as exc:
-            raise ArgError("--split-file", str(exc)) from None
-        split_of = splits.assign_from_file(keys, mapping)
-        items = [i for i in items if i.key in split_of]
-        if not items:
-            raise ArgError("--split-file", "names none of the instances found")
-        known = set(keys) | {k.split("/", 1)[1] for k in keys}
-        unknown = sorted(k for k in mapping if k not in known)
-        if unknown:
-            click.echo(f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
-                       f"(first: {unknown[0]}); they are ignored", err=True)
-        import hashlib
-
-        split_desc = {"file": str(Path(split_file).resolve()),
-                      "sha256": hashlib.sha256(Path(split_file).read_bytes()).hexdigest()}
-    else:
-        split_of = splits.assign_by_hash(keys, fractions)
-        split_desc = {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}
-
-    config.update(seed=seed, timeout=timeout, half=bool(half), out=str(out.resolve()),
-                  categories=[c.name for c in cats], limit=limit, source=source_desc,
-                  background=describe_background(background),
-                  split=split_desc)
-    return config, items, split_of, background
 
 
 @main.command()
@@ -379,28 +151,6 @@ def chamfer(a, b, max_points, seed):
     click.echo(f"chamfer {d:.8g}  x100 {100 * d:.6g}  ({len(pa)} vs {len(pb)} points)")
 
 
-def parse_gpus(text: str | None) -> list[int]:
-    if not text:
-        return []
-    try:
-        gpus = [int(x) for x in text.split(",")]
-    except ValueError:
-        raise ArgError("--gpus", f"expected indices like 0,1, got {text!r}") from None
-    if any(g < 0 for g in gpus):
-        raise ArgError("--gpus", "indices must be >= 0")
-    return gpus
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    try:
-        index, count = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise ArgError("--shard", f"expected I/N like 0/4, got {text!r}") from None
-    if not (count >= 1 and 0 <= index < count):
-        raise ArgError("--shard", f"expected 0 <= I < N, got {text!r}")
-    return index, count
-
-
 def check_device(device: str) -> int:
     """Ask Cycles (in a short Blender process) which GPU kinds it finds; ArgError if the one asked
     for is absent. Returns how many GPUs ``device`` will render on (0: auto falls back to the CPU)."""
@@ -423,55 +173,6 @@ def check_device(device: str) -> int:
     return len(found.get(kind, [])) if kind else 0
 
 
-def visible_gpus(count: int) -> list:
-    """The first ``count`` GPUs as CUDA_VISIBLE_DEVICES names them (a scheduler's allocation,
-    possibly UUIDs), else the indices 0..count-1; worker k gets entry k % count."""
-    visible = [g.strip() for g in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if g.strip()]
-    return visible[:count] if visible else list(range(count))
-
-
-def parse_workers(text: str) -> int | None:
-    """``--workers``: a count from 1 to 256, or None for auto."""
-    if text.strip().lower() == "auto":
-        return None
-    try:
-        workers = int(text)
-    except ValueError:
-        raise ArgError("--workers", f"must be a number or auto, got {text!r}") from None
-    if not 1 <= workers <= 256:
-        raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
-    return workers
-
-
-def check_executor(kind: str, address: str | None) -> None:
-    if kind == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise ArgError("--executor", "ray is not installed: pip install -e '.[ray]'") from None
-    elif address:
-        raise ArgError("--ray-address", "only with --executor ray")
-
-
-def make_executor(kind: str, address: str | None, workers: int | None, config: dict, gpus: list[int]):
-    from .executors import LocalExecutor, RayExecutor
-
-    if kind == "ray":
-        return RayExecutor(address, workers, int(config.get("threads", 1)), config.get("memory_limit_mb"),
-                           gpus_per_task=1.0 if config["device"] != "cpu" else 0.0,
-                           device_auto=config["device"] == "auto")
-    return LocalExecutor(workers, int(config.get("threads", 0)), config.get("memory_limit_mb"),
-                         Path(config["out"]) / ".logs", gpus, pin=bool(config.get("pin", True)))
-
-
-def describe_background(background) -> dict:
-    if background is None:
-        return {"kind": "white"}
-    if isinstance(background, dict):
-        return {"per_category": {name: b.describe() for name, b in sorted(background.items())}}
-    return background.describe()
-
-
 # Commands that live in their own modules; each module exposes ``command`` (a click
 # command or group) and keeps heavy imports (torch, ...) inside the command bodies.
 PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.merge", "shapenetcoco.model.cli")
@@ -481,12 +182,7 @@ def _register_plugins() -> None:
     import importlib
 
     for module in PLUGIN_COMMANDS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name and module.startswith(exc.name):
-                continue  # not written yet
-            raise
+        mod = importlib.import_module(module)
         main.add_command(mod.command)
 
 

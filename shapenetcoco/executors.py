@@ -1,8 +1,10 @@
 """Where instances are built: a local pool of Blender workers, or a Ray cluster.
 
-Both run ``generate.build_instance`` for each instance and hand every result
-back to the driver (the ``Generator``), which alone moves instances into place
-and writes the manifest. With Ray, OUT must be on a filesystem every node
+Both have one interface, ``run(spec, items, on_result, stop, warn)``: they run
+``build.build_instance(spec, item, worker)`` for each instance and hand every result
+back to the driver (``generate.Generator``) through ``on_result(item, built, error)``;
+the driver alone moves instances into place and writes the manifest. ``stop()`` asks
+them to start no new instance. With Ray, OUT must be on a filesystem every node
 sees (NFS, Lustre, ...): builds write into ``OUT/.partial/`` and the driver
 renames them, so an instance is complete or absent as with the local pool.
 """
@@ -15,16 +17,16 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
+from .build import Built, BuildSpec, RemoteError, build_instance, failure_reason
 from .render import WorkerProcess
+from .settings import RunSettings
 from .sources.items import MeshItem
 
-OnResult = Callable[[MeshItem, object, BaseException | None], None]
+OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 
 
 class LocalExecutor:
     """``workers`` threads, each driving its own long-lived Blender process."""
-
-    name = "local"
 
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
                  gpus: list[int] | None = None, pin: bool = True):
@@ -48,12 +50,13 @@ class LocalExecutor:
             self.local.proc = proc
         return proc
 
-    def run(self, build: Callable, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool]) -> None:
+    def run(self, spec: BuildSpec, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool],
+            warn: Callable[[str], None] = lambda message: None) -> None:
         def task(item: MeshItem) -> None:
             if stop():
                 return
             try:
-                built = build(item, self.worker())
+                built = build_instance(spec, item, self.worker(), warn)
             except Exception as exc:  # every failure goes back to the driver
                 on_result(item, None, exc)
             else:
@@ -75,15 +78,15 @@ class RayExecutor:
     """One Ray actor per worker slot, each holding a Blender process; tasks lost with a node
     or a killed actor are retried (``max_task_retries``) on a restarted actor."""
 
-    name = "ray"
-
     def __init__(self, address: str | None, workers: int | None, threads: int, memory_limit_mb: int | None,
-                 gpus_per_task: float = 0.0, retries: int = 3, device_auto: bool = False):
+                 gpus_per_task: float = 0.0, retries: int = 3, device_auto: bool = False, pin: bool = True):
         self.address, self.workers, self.threads = address, workers, threads
         self.memory_limit_mb, self.gpus_per_task, self.retries = memory_limit_mb, gpus_per_task, retries
-        self.device_auto = device_auto
+        self.device_auto, self.pin = device_auto, pin
+        self.pin_cores = None  # each actor decides
 
-    def run(self, build_args: dict, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool]) -> None:
+    def run(self, spec: BuildSpec, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool],
+            warn: Callable[[str], None] = lambda message: None) -> None:
         import ray
 
         started_here = not ray.is_initialized()
@@ -102,7 +105,7 @@ class RayExecutor:
                 slots = min(slots, max(1, int(gpus // self.gpus_per_task)))
             actor_cls = ray.remote(max_restarts=-1, max_task_retries=self.retries)(BuildActor)
             actors = [actor_cls.options(num_cpus=self.threads, num_gpus=self.gpus_per_task).remote(
-                build_args, self.threads, self.memory_limit_mb) for _ in range(min(slots, max(len(items), 1)))]
+                spec, self.threads, self.memory_limit_mb, self.pin) for _ in range(min(slots, max(len(items), 1)))]
             pending: dict = {}
             queue = list(items)
             free = list(actors)
@@ -122,8 +125,6 @@ class RayExecutor:
                     on_result(item, None, exc)
                     continue
                 if error is not None:
-                    from .generate import RemoteError
-
                     on_result(item, None, RemoteError(error))
                 else:
                     on_result(item, built, None)
@@ -137,38 +138,20 @@ class RayExecutor:
 class BuildActor:
     """Lives in a Ray worker process; owns one Blender process for all its instances."""
 
-    def __init__(self, build_args: dict, threads: int, memory_limit_mb: int | None):
-        import os
-
-        from .sources.backgrounds import open_source
-
-        self.args = build_args
-        desc = build_args["background"]
-        if desc is None:
-            self.background = None
-        elif "per_category" in desc:
-            self.background = {name: open_source(d) for name, d in desc["per_category"].items()}
-        else:
-            self.background = open_source(desc)
-        log = Path(build_args["out"]) / ".logs" / f"ray-worker-{os.getpid()}.log"
+    def __init__(self, spec: BuildSpec, threads: int, memory_limit_mb: int | None, pin: bool):
+        self.spec = spec  # unpickled here: the background source is opened again on first use
+        log = Path(spec.out) / ".logs" / f"ray-worker-{os.getpid()}.log"
         gpu_ids = _ray_gpu_ids()
         # Ray places at most a node's CPUs / threads actors on it; each worker claims cores of its own
         self.proc = WorkerProcess(log, threads=threads, memory_limit_mb=memory_limit_mb,
                                   gpu=gpu_ids[0] if gpu_ids else None,
-                                  pin_cores=pin_count(1, threads) if build_args["config"].get("pin", True) else 0)
+                                  pin_cores=pin_count(1, threads) if pin else 0)
 
     def build(self, item: MeshItem):
-        from .generate import build_instance
-
-        background = self.background.get(item.category) if isinstance(self.background, dict) else self.background
         try:
-            built = build_instance(Path(self.args["out"]), self.args["config"], item,
-                                   self.args["split_of"][item.key], background, self.proc)
+            return build_instance(self.spec, item, self.proc), None
         except Exception as exc:  # reported to the driver, which records the failure
-            from .generate import failure_reason
-
             return None, failure_reason(exc)
-        return built, None
 
 
 def usable_cores() -> int:
@@ -207,7 +190,7 @@ def auto_workers(instances: int, gpus: list | None = None, gpu_render: bool = Fa
                  memory_limit_mb: int | None = None) -> int:
     """``--workers auto``: one per GPU of ``gpus``; one for a single GPU (``gpu_render``);
     otherwise one per ``threads`` usable cores (default 1: one-thread workers pinned to their
-    own cores beat one many-thread worker: README, Throughput), at most one per instance to
+    own cores beat one many-thread worker: benchmarks/README.md, "Throughput"), at most one per instance to
     build and per ``WORKER_MEMORY_MB`` (or ``--memory-limit``) of available memory."""
     if gpus:
         return max(1, min(len(gpus), instances))
@@ -234,3 +217,12 @@ def _ray_gpu_ids() -> list[int]:
         return [int(g) for g in ray.get_gpu_ids()]
     except Exception:
         return []
+
+
+def make_executor(run: RunSettings, log_dir: Path):
+    """The executor a run asks for."""
+    if run.executor == "ray":
+        return RayExecutor(run.ray_address, run.workers or None, run.threads, run.memory_limit_mb,
+                           gpus_per_task=1.0 if run.device != "cpu" else 0.0, device_auto=run.device == "auto",
+                           pin=run.pin)
+    return LocalExecutor(run.workers, run.threads, run.memory_limit_mb, log_dir, list(run.gpus), pin=run.pin)

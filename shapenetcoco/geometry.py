@@ -1,6 +1,7 @@
 """Camera geometry on NOCS maps: back-projection, projection, DLT camera recovery.
 
-All functions take OpenCV cameras (``K`` (3, 3), ``world_to_camera`` (4, 4);
+Camera recovery from the same correspondences (the DLT) is ``dlt.py``. All functions
+take OpenCV cameras (``K`` (3, 3), ``world_to_camera`` (4, 4);
 pixel centres at integer coordinates) and work in the model file's frame.
 """
 
@@ -27,8 +28,3 @@ def pixel_grid(mask: np.ndarray) -> np.ndarray:
     """(n, 2) float (u, v) = (column, row) of the True pixels of an (H, W) mask, row-major."""
     rows, cols = np.nonzero(mask)
     return np.stack([cols, rows], axis=1).astype(np.float64)
-
-
-# The normalised DLT, its RQ decomposition and the reprojection RMS are shared with the
-# reference model's camera recovery (numpy + scipy, no torch).
-from .model.dlt import decompose, dlt, reprojection_rms  # noqa: E402,F401

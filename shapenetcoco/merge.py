@@ -10,8 +10,8 @@ from pathlib import Path
 
 import click
 
+from . import contract
 from .io import manifest as mf
-from .splits import SPLITS
 
 
 class MergeError(ValueError):
@@ -19,15 +19,16 @@ class MergeError(ValueError):
 
 
 def read_shard(path: Path) -> tuple[dict, list[dict]]:
-    meta_path = path / "dataset.json"
+    meta_path = path / contract.DATASET_JSON
     if not meta_path.is_file():
         raise MergeError(f"{path} is not a dataset (no dataset.json)")
-    if (path / ".partial").exists() and any((path / ".partial").iterdir()):
+    partial = path / contract.PARTIAL_DIR
+    if partial.exists() and any(partial.iterdir()):
         raise MergeError(f"{path} is unfinished (.partial/ is not empty): finish it with the same generate command")
-    failures = path / "failures.jsonl"
+    failures = path / contract.FAILURES
     if failures.exists() and failures.read_text().strip():
         raise MergeError(f"{path} has failed instances ({failures}); fix them or re-run before merging")
-    return json.loads(meta_path.read_text()), mf.read_lines(path / "manifest.jsonl")
+    return json.loads(meta_path.read_text()), mf.read_lines(path / contract.MANIFEST)
 
 
 def merge(out: Path, shards: list[Path], move: bool = False) -> int:
@@ -37,7 +38,7 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
         meta, lines = read_shard(shard)
         metas.append(meta)
         for record in lines:
-            key = f"{record['synset']}/{record['model_id']}"
+            key = contract.record_key(record)
             if key in records:
                 raise MergeError(f"{key} is in two shards ({records[key][0]} and {shard})")
             records[key] = (shard, record)
@@ -58,17 +59,9 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
             dst.parent.mkdir(parents=True, exist_ok=True)
             transfer(str(src), str(dst))
     ordered = [r for _, (_, r) in sorted(records.items())]
-    mf.write_atomic(out / "manifest.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in ordered))
-    (out / "splits").mkdir(exist_ok=True)
-    per_split = {s: sorted(k for k, (_, r) in records.items() if r["split"] == s) for s in SPLITS}
-    for split, keys in per_split.items():
-        mf.write_atomic(out / "splits" / f"{split}.txt", "".join(k + "\n" for k in keys))
-    counts = {"instances": len(ordered), "views": sum(r["views"] for r in ordered),
-              "per_split": {s: len(k) for s, k in per_split.items()}, "per_category": {}}
-    for r in ordered:
-        counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
-    record = dict(metas[0], counts=counts)  # shard configs hold no runtime keys (the shard included)
-    mf.write_atomic(out / "dataset.json", json.dumps(record, indent=1, sort_keys=True) + "\n")
+    from .generate import write_index
+
+    write_index(out, ordered, metas[0])  # shard configs hold no run settings (the shard included)
     return len(ordered)
 
 

@@ -1,7 +1,7 @@
 """Make a mesh ready for the Blender worker: validate it, compute its NOCS transform,
 convert formats Blender's OBJ importer does not read, write procedural models.
 
-The NOCS transform (DESIGN.md section 2): ``nocs = (p - centre) / diagonal + 0.5``
+The NOCS transform (docs/design.md, "NOCS transform"): ``nocs = (p - centre) / diagonal + 0.5``
 with ``centre`` and ``diagonal`` of the tight axis-aligned bounding box of the
 vertices used by faces, in the file's own axes.
 """

@@ -1,24 +1,10 @@
 """Jobs: everything random about an instance is decided here, so a job file fully
 determines its images.
 
-A job (the JSON contract read by ``blender_scripts/worker.py``)::
-
-    {
-      "version": 1,
-      "key": "<synset>/<model_id>",
-      "mesh": {"path": "/abs/model.obj"},
-      "nocs": {"centre": [x, y, z], "diagonal": d},
-      "render": {"width": W, "height": H, "samples": 16, "denoise": "fast"|"accurate"|"none",
-                 "max_bounces": 3, "layers": K, "seed": S, "rgb": true,
-                 "clip_start": near, "clip_end": far},
-      "world": {"color": [r, g, b], "strength": s},
-      "views": [{"index": i, "K": 3x3, "world_to_camera": 4x4 (OpenCV),
-                 "lights": [{"matrix_world": 4x4, "energy": W, "size": m, "color": [r, g, b]}]}],
-      "raw_dir": "/abs/folder/for/raw/renders"
-    }
-
-Render threads are not part of a job (they change speed, not images): the
-worker takes them from the SHAPENETCOCO_THREADS environment variable.
+The job is the JSON contract read by ``blender_scripts/worker.py``; its schema, with
+every key and unit, is ``shapenetcoco/jobschema.py``, and a job is checked against it
+here, when planned, as well as in the worker. Render threads are not part of a job
+(they change speed, not images): the worker takes them from the environment.
 
 Random streams are separate per purpose (cameras, lights, backgrounds) and
 seeded from (seed, instance key), so the result of an instance does not
@@ -33,10 +19,10 @@ import hashlib
 import numpy as np
 
 from . import cameras
+from .jobschema import JOB_VERSION, check_job
 from .meshprep import PreparedMesh
+from .settings import RenderSettings
 from .sources.items import MeshItem
-
-JOB_VERSION = 1
 
 
 def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
@@ -44,30 +30,25 @@ def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "big"))
 
 
-def intrinsics(config: dict) -> cameras.Intrinsics:
-    return cameras.Intrinsics(int(config["width"]), int(config["height"]), float(config["fx"]),
-                              float(config["fy"]), float(config["cx"]), float(config["cy"]))
-
-
-def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
-              background=None) -> tuple[dict, list[dict], list]:
+def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,
+              background=None, device: str = "cpu") -> tuple[dict, list[dict], list]:
     """The job of one instance, per-view metadata, and per-view background images.
 
     Returns (job, views_meta, backgrounds) where views_meta[i] holds the
     sampled azimuth/elevation/distance and the background spec (JSON-able),
     and backgrounds[i] is the (H, W, 3) float32 linear background or None.
     """
-    seed = int(config["seed"])
-    intr = intrinsics(config)
+    seed = int(settings.seed)
+    intr = settings.intrinsics
     cam_rng = stream(seed, item.key, "cameras")
     light_rng = stream(seed, item.key, "lights")
     bg_rng = stream(seed, item.key, "backgrounds")
     views, meta, images = [], [], []
     distances = []
-    for index in range(int(config["views"])):
-        cam = cameras.sample_view(cam_rng, intr, config, mesh.diagonal, mesh.centre)
+    for index in range(int(settings.views)):
+        cam = cameras.sample_view(cam_rng, intr, settings, mesh.diagonal, mesh.centre)
         lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"],
-                                         mesh.diagonal, config)
+                                         mesh.diagonal, settings)
         distances.append(cam["distance"])
         views.append({"index": index, "K": intr.K.tolist(),
                       "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights})
@@ -86,15 +67,16 @@ def build_job(item: MeshItem, mesh: PreparedMesh, config: dict, raw_dir: str,
         "key": item.key,
         "mesh": {"path": str(mesh.obj_path)},
         "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
-        "render": {"width": intr.width, "height": intr.height, "samples": int(config["samples"]),
-                   "denoise": config["denoise"], "max_bounces": int(config["max_bounces"]),
-                   "layers": int(config["layers"]), "seed": render_seed, "rgb": True,
-                   "engine": config.get("engine", "cycles"), "device": config.get("device", "cpu"),
+        "render": {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
+                   "denoise": settings.denoise, "max_bounces": int(settings.max_bounces),
+                   "layers": int(settings.layers), "seed": render_seed, "rgb": True,
+                   "engine": settings.engine, "device": device,
                    # every surface point lies within half a diagonal of the box centre
                    "clip_start": max(min(distances) - 0.6 * mesh.diagonal, 1e-4 * mesh.diagonal),
                    "clip_end": max(distances) + 0.6 * mesh.diagonal},
-        "world": dict(config["world"]),
+        "world": dict(settings.world),
         "views": views,
         "raw_dir": str(raw_dir),
     }
+    check_job(job)
     return job, meta, images

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-SPLITS = ("train", "val", "test")
+from .contract import SPLITS
 
 
 class SplitError(ValueError):

@@ -335,7 +335,7 @@ def make_hostile(d: Path) -> dict[str, bool]:
 
 
 def test_hostile_files(tmp_path, monkeypatch):
-    monkeypatch.setattr(bg, "MAX_PIXELS", 50_000)
+    monkeypatch.setattr(bg.base, "MAX_PIXELS", 50_000)
     d = tmp_path / "hostile"
     expected = make_hostile(d)
     src = PhotoFolder(d)

@@ -197,11 +197,11 @@ def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
     from shapenetcoco import catalog, meshprep, plan
     from shapenetcoco.render import WorkerProcess
+    from shapenetcoco.settings import RenderSettings
     from shapenetcoco.sources.items import MeshItem
 
-    config = catalog.load_preset("plain")
-    config.update(width=96, height=72, fx=617.1 * 0.15, fy=617.1 * 0.15, cx=47.5 * 0.99, cy=36.0,
-                  views=2, samples=4, seed=1)
+    config = RenderSettings.from_preset(catalog.load_preset("plain"), width=96, height=72, fx=617.1 * 0.15,
+                                        fy=617.1 * 0.15, cx=47.5 * 0.99, cy=36.0, views=2, samples=4, seed=1)
     item = MeshItem("chairs", "03001627", "chair", path=real_meshes / "children_chair" / "model.obj")
     mesh = meshprep.prepare(item, tmp_path, None)
     job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"))

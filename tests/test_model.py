@@ -17,7 +17,8 @@ from click.testing import CliRunner
 from conftest import ROOT, run_cli
 from shapenetcoco import chamfer as ch
 from shapenetcoco.cli import main
-from shapenetcoco.model import dlt, losses, nets
+from shapenetcoco import dlt
+from shapenetcoco.model import losses, nets
 from shapenetcoco.model.data import (MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, MultiViewDataset,
                                      ViewCountBatchSampler, ViewDataset, list_instances, load_view,
                                      read_camera)

@@ -51,7 +51,7 @@ class Instance:
 
     @property
     def key(self) -> str:
-        return f"{self.synset}/{self.model_id}"
+        return contract.instance_key(self.synset, self.model_id)
 
 
 def resolve_synset(category: str | None) -> str | None:

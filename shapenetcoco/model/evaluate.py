@@ -38,7 +38,7 @@ import torch
 
 from .. import chamfer as ch
 from .. import contract
-from . import dlt
+from .. import dlt
 from .data import MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, frame, list_instances, load_view
 from .train import load_checkpoint, model_from_checkpoint, pick_device
 

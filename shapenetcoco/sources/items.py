@@ -6,6 +6,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..contract import instance_key
+
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -33,4 +35,4 @@ class MeshItem:
     @property
     def key(self) -> str:
         """"<synset>/<model_id>", the name used in splits and the manifest."""
-        return f"{self.synset}/{self.model_id}"
+        return instance_key(self.synset, self.model_id)

@@ -1,6 +1,6 @@
 """``shapenetcoco verify OUT``: prove that a dataset is intact and geometrically right.
 
-Checks (README "Verify" gives each tolerance and the measurement behind it):
+Checks (docs/accuracy.md gives each tolerance and the measurement behind it):
 
 - structure: dataset.json, manifest, splits and folders agree; every file of
   the contract is present, decodes, and matches its sha256 and size; splits are

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import cameras, contract, geometry
+from .. import cameras, contract, dlt, geometry
 from .report import Tolerances
 
 
@@ -36,9 +36,9 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
         points = geometry.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
         if len(points) >= 12:
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
-            P = geometry.dlt(pixels[pick], points[pick])
-            rms = geometry.reprojection_rms(P, pixels[pick], points[pick])
-            _, _, _, c = geometry.decompose(P)
+            P = dlt.dlt(pixels[pick], points[pick])
+            rms = dlt.reprojection_rms(P, pixels[pick], points[pick])
+            _, _, _, c = dlt.decompose(P)
             true_c = cameras.invert_rigid(v["w2c"])[:3, 3]
             dlt_rms.append(rms)
             centre_err.append(float(np.linalg.norm(c - true_c) / v["diag"]))

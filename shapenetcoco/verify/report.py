@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 
 @dataclass(frozen=True)
 class Tolerances:
-    """Limits of the checks (README "Verify": each comes from measurements on clean data)."""
+    """Limits of the checks (docs/accuracy.md, "Verify tolerances": each comes from measurements on clean data)."""
 
     nocs_range: float = 1e-4          # NOCS outside [0, 1] by more than this fails
     png_levels: int = 1               # 8-bit PNG vs round(255 * EXR), in levels

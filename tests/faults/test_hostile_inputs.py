@@ -231,7 +231,7 @@ def test_split_file_parser_only_raises_split_error(tmp_path, lines):
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=30))
 def test_range_parser_only_raises_arg_error(text):
-    from shapenetcoco.cli import ArgError, parse_range
+    from shapenetcoco.options import ArgError, parse_range
 
     try:
         lo, hi = parse_range("--distance", text)
@@ -273,7 +273,7 @@ FIELDS = [["version"], ["mesh", "path"], ["nocs", "diagonal"], ["nocs", "centre"
                                           st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=5),
                                           st.lists(st.floats(-1e3, 1e3), max_size=5)))
 def test_job_validation_only_raises_job_error(tmp_path, field, value):
-    from blender_scripts.jobcheck import JobError, check_job
+    from shapenetcoco.jobschema import JobError, check_job
 
     try:
         check_job(mutate(valid_job(tmp_path), field, value))
@@ -295,7 +295,7 @@ def test_job_validation_only_raises_job_error(tmp_path, field, value):
     (["render", "width"], float("nan"), "render.width"), (["render", "samples"], float("inf"), "render.samples"),
 ])
 def test_job_validation_rejects_out_of_range(tmp_path, field, value, needle):
-    from blender_scripts.jobcheck import JobError, check_job
+    from shapenetcoco.jobschema import JobError, check_job
 
     job = valid_job(tmp_path)
     check_job(job)

@@ -1,9 +1,8 @@
 """Photo decoding: open, validate and convert a photo, then read a region in linear light.
 
-The pixel budget and size limits (:data:`MAX_PIXELS`, :data:`MIN_SIDE`,
-:data:`JPEG_DRAFT_PIXELS`) are read at call time from the
-:mod:`shapenetcoco.sources.backgrounds` package namespace, so setting them
-there (as the tests do) takes effect.
+The pixel budget and size limits (``base.MAX_PIXELS``, ``base.MIN_SIDE``,
+``base.JPEG_DRAFT_PIXELS``) are read at call time, so setting them on
+:mod:`shapenetcoco.sources.backgrounds.base` (as the tests do) takes effect.
 """
 
 from __future__ import annotations
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ...colour import SRGB8_TO_LINEAR, srgb_to_linear
+from . import base
 from .base import BackgroundError
 
 
@@ -28,7 +28,7 @@ def _open_photo(path: Path, out_w: int, out_h: int, crop_for_size):
     """
     from PIL import Image, ImageOps
 
-    from . import JPEG_DRAFT_PIXELS, MAX_PIXELS, MIN_SIDE  # the package's current values (see above)
+    MAX_PIXELS, MIN_SIDE, JPEG_DRAFT_PIXELS = base.MAX_PIXELS, base.MIN_SIDE, base.JPEG_DRAFT_PIXELS  # noqa: N806
 
     try:
         with warnings.catch_warnings():

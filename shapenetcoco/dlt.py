@@ -12,7 +12,7 @@ Predicted maps are noisy and often nearly planar: the linear DLT then may pick
 the camera's twin on the other side of the points (all of them behind it);
 ``camera_from_map`` takes the twin that has them in front. With the true K the
 pose is also refined on the reprojection error from both twins (``refine``).
-numpy + scipy.
+numpy + scipy: core geometry, used by ``verify`` and by the reference model (``model/``).
 """
 
 from __future__ import annotations

@@ -1,0 +1,218 @@
+"""Scene setup inside Blender: render settings, device, mesh import, world, camera, lights.
+
+Imported by ``worker.py`` after it has claimed its cores (``pinning.py``), since
+importing bpy starts Blender's thread pools.
+"""
+
+from __future__ import annotations
+
+import os
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
+
+
+def reset_scene() -> None:
+    """Empty the file: no objects, materials, images, lights left from a previous job."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    for collection in (bpy.data.meshes, bpy.data.materials, bpy.data.images,
+                       bpy.data.lights, bpy.data.cameras, bpy.data.worlds):
+        for block in list(collection):
+            collection.remove(block)
+
+
+def setup_render(scene, settings: dict) -> None:
+    """Cycles on the CPU, fixed seed, exact resolution, standard colour management."""
+    render = scene.render
+    render.engine = "CYCLES"
+    render.resolution_x = settings["width"]
+    render.resolution_y = settings["height"]
+    render.resolution_percentage = 100
+    render.pixel_aspect_x = 1.0
+    render.pixel_aspect_y = 1.0
+    render.film_transparent = True
+    render.use_persistent_data = True
+    render.use_compositing = False
+    render.use_sequencer = False
+    threads = int(os.environ.get("SHAPENETCOCO_THREADS", "0") or 0)
+    render.threads_mode = "FIXED" if threads > 0 else "AUTO"
+    if threads > 0:
+        render.threads = threads
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
+    cycles = scene.cycles
+    cycles.seed = int(settings.get("seed", 0)) % (2**31)
+    cycles.use_animated_seed = False
+    cycles.use_adaptive_sampling = False
+    cycles.sample_offset = 0
+    cycles.use_auto_tile = False
+
+
+def setup_device(scene, device: str) -> str:
+    """Cycles device: "cpu", "cuda", "optix" or "auto" (OptiX, then CUDA, then the CPU).
+    Returns the device used; raises when a GPU kind was asked for and none is present."""
+    if device == "cpu":
+        scene.cycles.device = "CPU"
+        return "cpu"
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    for kind in (["OPTIX", "CUDA"] if device == "auto" else [device.upper()]):
+        try:
+            prefs.compute_device_type = kind
+        except TypeError:
+            continue
+        prefs.get_devices()
+        gpus = [d for d in prefs.devices if d.type == kind]
+        if gpus:
+            for d in prefs.devices:
+                d.use = d.type == kind
+            scene.cycles.device = "GPU"
+            return kind.lower()
+    if device == "auto":
+        scene.cycles.device = "CPU"
+        return "cpu"
+    raise RuntimeError(f"--device {device}: Cycles finds no {device.upper()} device on this machine")
+
+
+def set_rgb_engine(scene, settings: dict) -> None:
+    """Cycles (default) or EEVEE for the shaded RGB; the maps always come from Cycles."""
+    if settings.get("engine", "cycles") == "eevee":
+        for name in ("BLENDER_EEVEE", "BLENDER_EEVEE_NEXT"):
+            try:
+                scene.render.engine = name
+                break
+            except TypeError:
+                continue
+        scene.eevee.taa_render_samples = int(settings["samples"])
+    else:
+        scene.render.engine = "CYCLES"
+
+
+def set_shading_quality(scene, settings: dict) -> None:
+    """Settings of the shaded RGB render."""
+    cycles = scene.cycles
+    cycles.samples = int(settings["samples"])
+    cycles.max_bounces = int(settings.get("max_bounces", 4))
+    cycles.diffuse_bounces = min(cycles.max_bounces, 2)
+    cycles.glossy_bounces = min(cycles.max_bounces, 2)
+    cycles.transmission_bounces = min(cycles.max_bounces, 4)
+    cycles.transparent_max_bounces = 8
+    cycles.caustics_reflective = False
+    cycles.caustics_refractive = False
+    cycles.pixel_filter_type = "BLACKMAN_HARRIS"
+    cycles.filter_width = 1.5
+    denoise = settings.get("denoise", "fast")
+    cycles.use_denoising = denoise != "none"
+    if cycles.use_denoising:
+        cycles.denoiser = "OPENIMAGEDENOISE"
+        cycles.denoising_prefilter = "FAST" if denoise == "fast" else "ACCURATE"
+        cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+        cycles.denoising_use_gpu = False
+
+
+def set_peel_quality(scene) -> None:
+    """One sample through each pixel centre, no light bounces, every transparent hit."""
+    cycles = scene.cycles
+    cycles.samples = 1
+    cycles.use_denoising = False
+    cycles.max_bounces = 0
+    cycles.diffuse_bounces = 0
+    cycles.glossy_bounces = 0
+    cycles.transmission_bounces = 0
+    cycles.volume_bounces = 0
+    cycles.transparent_max_bounces = MAX_TRANSPARENT_BOUNCES
+    cycles.min_transparent_bounces = MAX_TRANSPARENT_BOUNCES
+    cycles.pixel_filter_type = "BOX"
+    cycles.filter_width = 0.01
+
+
+def import_mesh(path: str) -> list:
+    """Import an OBJ keeping the file's coordinates as world coordinates.
+
+    The OBJ importer stores the file's vertex coordinates in the mesh and puts
+    its axis conversion in ``matrix_world``; resetting that to identity makes
+    Blender's world frame the file's frame (the frame of the NOCS transform and
+    of the cameras in the job).
+    """
+    before = set(bpy.data.objects)
+    bpy.ops.wm.obj_import(filepath=path, use_split_objects=False, use_split_groups=False,
+                          validate_meshes=False)
+    objects = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
+    if not objects:
+        raise RuntimeError(f"the OBJ importer made no mesh object from {path}")
+    faces = 0
+    for obj in objects:
+        obj.matrix_world = Matrix.Identity(4)
+        faces += len(obj.data.polygons)
+        if not obj.data.materials:
+            obj.data.materials.append(default_material())
+    if faces == 0:
+        raise RuntimeError(f"{path} has no faces after import")
+    return objects
+
+
+def default_material():
+    mat = bpy.data.materials.get("__default") or bpy.data.materials.new("__default")
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes.get("Principled BSDF")
+    if bsdf is not None:
+        bsdf.inputs["Base Color"].default_value = (0.7, 0.7, 0.7, 1.0)
+    return mat
+
+
+def setup_world(scene, world_spec: dict) -> None:
+    world = bpy.data.worlds.new("world")
+    world.use_nodes = True
+    background = world.node_tree.nodes.get("Background")
+    colour = world_spec.get("color", [1.0, 1.0, 1.0])
+    background.inputs["Color"].default_value = (*colour, 1.0)
+    background.inputs["Strength"].default_value = float(world_spec.get("strength", 0.5))
+    scene.world = world
+
+
+def make_camera(scene, settings: dict):
+    data = bpy.data.cameras.new("camera")
+    cam = bpy.data.objects.new("camera", data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    data.sensor_fit = "HORIZONTAL"
+    # sensor width = image width (mm) makes lens (mm) = fx (px): Blender clamps lens below 1 mm
+    data.sensor_width = float(settings["width"])
+    data.clip_start = float(settings["clip_start"])
+    data.clip_end = float(settings["clip_end"])
+    return cam
+
+
+def place_camera(cam, view: dict, width: int, height: int) -> None:
+    """Exact pinhole: pixel (u, v) of OpenCV (centre at integers) is Blender's [u, u+1]."""
+    K = np.asarray(view["K"], dtype=np.float64)
+    fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
+    data = cam.data
+    data.lens = fx * data.sensor_width / width
+    data.shift_x = (width / 2.0 - (cx + 0.5)) / width
+    data.shift_y = ((cy + 0.5) - height / 2.0) / width
+    camera_to_world = np.linalg.inv(np.asarray(view["world_to_camera"], dtype=np.float64))
+    blender = camera_to_world @ np.diag([1.0, -1.0, -1.0, 1.0])
+    cam.matrix_world = Matrix(blender.tolist())  # rows; a nested list would be read as columns
+
+
+def place_lights(scene, lights: list, existing: list) -> list:
+    """Lights given in world coordinates by the job (decided per view in Python)."""
+    while len(existing) < len(lights):
+        data = bpy.data.lights.new(f"light{len(existing)}", type="AREA")
+        obj = bpy.data.objects.new(data.name, data)
+        scene.collection.objects.link(obj)
+        existing.append(obj)
+    for obj, spec in zip(existing, lights):
+        obj.hide_render = False
+        obj.data.energy = float(spec["energy"])
+        obj.data.size = float(spec["size"])
+        obj.data.color = spec.get("color", [1.0, 1.0, 1.0])
+        obj.matrix_world = Matrix(np.asarray(spec["matrix_world"], dtype=np.float64).tolist())
+    for obj in existing[len(lights):]:
+        obj.hide_render = True
+    return existing

@@ -1,0 +1,150 @@
+"""The unit of work: build one instance into ``OUT/.partial/<synset>_<model_id>/``.
+
+A build runs wherever an executor puts it (a thread of the local pool, a Ray actor on
+another node). It renders the instance in a Blender worker, writes every file of the
+data contract into its partial folder and returns a :class:`Built`; it never touches
+the manifest or the final folders, which only the driver (``generate.Generator``)
+writes. Everything it needs is in a picklable :class:`BuildSpec`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from . import composite, contract, meshprep, plan
+from .io import manifest as mf
+from .render import RenderError, WorkerProcess
+from .settings import RenderSettings
+from .sources.items import MeshItem
+
+
+class RemoteError(RuntimeError):
+    """A failure reported by a build that ran elsewhere (a Ray actor); its text is the reason."""
+
+
+def failure_reason(exc: BaseException) -> str:
+    """The one-line reason recorded in failures.jsonl."""
+    known = (meshprep.MeshError, RenderError, composite.EmptyView, RemoteError)
+    return str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
+
+
+@dataclass(frozen=True)
+class BuildSpec:
+    """Everything a build needs, for any instance of the run.
+
+    ``background`` describes the background source (``BackgroundSource.describe()``, or
+    ``{"per_category": {name: description}}``, or None for white); ``opened`` may hold
+    the live source the driver already opened. It is not pickled: a build in another
+    process opens the source again from its description (:meth:`background_for`).
+    """
+
+    out: str
+    render: RenderSettings
+    split_of: dict[str, str]
+    device: str = "cpu"
+    timeout: float = 900.0
+    background: dict | None = None
+    opened: object = field(default=None, compare=False, repr=False)
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["opened"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
+    def background_for(self, category: str):
+        """The live background source of ``category`` (None: white)."""
+        if self.background is None:
+            return None
+        if self.opened is None:
+            from .sources.backgrounds import open_source
+
+            if "per_category" in self.background:
+                opened = {name: open_source(d) for name, d in self.background["per_category"].items()}
+            else:
+                opened = open_source(self.background)
+            object.__setattr__(self, "opened", opened)
+        return self.opened.get(category) if isinstance(self.opened, dict) else self.opened
+
+
+@dataclass
+class Built:
+    """An instance written into its partial folder, ready to be installed by the driver."""
+
+    partial: str
+    record: dict
+    timings: dict
+
+
+def partial_dir(out: Path, key: str) -> Path:
+    return Path(out) / contract.PARTIAL_DIR / contract.partial_name(key)
+
+
+def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
+    """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
+    input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
+    try:
+        return str(contract.source_rel(item.key) / path.relative_to(partial / "source"))
+    except ValueError:
+        return str(Path(item.path).resolve())
+
+
+def source_record(item: MeshItem) -> str | dict:
+    return str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)}
+
+
+def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
+                   warn: Callable[[str], None] = lambda message: None) -> Built:
+    """Render one instance and write all its files into its partial folder."""
+    out = Path(spec.out)
+    render = spec.render
+    split = spec.split_of[item.key]
+    partial = partial_dir(out, item.key)
+    shutil.rmtree(partial, ignore_errors=True)
+    raw, inst, source = partial / "raw", partial / "instance", partial / "source"
+    for d in (raw, inst):
+        d.mkdir(parents=True)
+    t0 = time.perf_counter()
+    mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
+    job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), spec.background_for(item.category),
+                                            device=spec.device)
+    for warning in mesh.warnings:
+        warn(f"warning: {item.key}: {warning}")
+    for view_meta in meta:
+        for warning in view_meta.get("background_warnings", ()):
+            warn(f"warning: {item.key}: background skipped: {warning}")
+    job_path = partial / "job.json"
+    job_path.write_text(json.dumps(job, indent=1))
+    t1 = time.perf_counter()
+    timings = worker.run(job_path, float(spec.timeout))
+    t2 = time.perf_counter()
+    for view, view_meta, bg in zip(job["views"], meta, backgrounds):
+        composite.write_view(raw, inst, job, view, view_meta, bg, half=render.half, all_layers=render.layers > 1)
+    shutil.rmtree(raw)
+    t3 = time.perf_counter()
+    folder = contract.instance_rel(split, item.key)
+    records = {str(folder / p.name): mf.sync_and_hash(p) for p in sorted(inst.iterdir())}
+    if source.exists():
+        records.update({str(contract.source_rel(item.key) / p.name): mf.sync_and_hash(p)
+                        for p in sorted(source.iterdir())})
+        mf.sync_dir(source)
+    mf.sync_dir(inst)
+    stored_job = dict(job, raw_dir=None)
+    stored_job["mesh"] = dict(job["mesh"], path=portable_mesh_path(Path(job["mesh"]["path"]), partial, item))
+    (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
+    records[str(contract.job_rel(item.key))] = mf.sync_and_hash(partial / "job.stored.json")
+    record = {"split": split, "category": item.category, "synset": item.synset,
+              "model_id": item.model_id, "views": len(job["views"]), "source": source_record(item),
+              "nocs": job["nocs"], "faces": mesh.faces, "files": records}
+    if mesh.warnings:
+        record["warnings"] = list(mesh.warnings)
+    timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,
+                    "finalize": time.perf_counter() - t3})
+    return Built(str(partial), record, timings)

@@ -1,0 +1,201 @@
+"""The job: the JSON contract between the driver and ``blender_scripts/worker.py``.
+
+Pure Python, standard library only: the worker imports this module before it
+touches a job, the driver (``shapenetcoco/plan.py``) writes jobs of this
+schema, and tests check both against it. One job describes one instance (one
+mesh, all its views); everything random is decided by the driver, so a job
+file fully determines the worker's outputs.
+
+Schema (version 1). "Mesh units" are the coordinates of the OBJ file, which
+are also Blender's world coordinates (the worker resets the importer's axis
+conversion). Keys marked *optional* may be left out; the worker then uses the
+default given.
+
+``version`` (int, required)
+    ``JOB_VERSION``; any other value is refused.
+``key`` (str, optional)
+    ``"<synset>/<model_id>"`` of the instance. Written by the driver for
+    people reading a job; the worker does not read it and it is not checked.
+``mesh`` (object, required)
+    ``path`` (str): absolute path of the prepared OBJ (must be a file).
+``nocs`` (object, required): the NOCS frame, ``nocs = (p - centre) / diagonal + 0.5``.
+    ``centre`` (3 numbers, mesh units): centre of the mesh's bounding box.
+    ``diagonal`` (number > 0, mesh units): length of the bounding box's diagonal.
+``render`` (object, required)
+    ``width``, ``height`` (int, 1..16384, pixels): image size.
+    ``samples`` (int, 1..65536): Cycles samples of the shaded RGB render
+    (EEVEE: TAA render samples). The peel renders always take one sample.
+    ``layers`` (int, 1..64): number of depth-peel layers written as
+    ``nocs_k`` / ``depth_k`` (the last hit is written in any case).
+    ``seed`` (int, 0..2**32-1): Cycles seed (the worker uses ``seed % 2**31``).
+    ``max_bounces`` (int, 0..1024, optional; worker default 4): Cycles total
+    bounces of the shaded render (diffuse and glossy are capped at 2,
+    transmission at 4).
+    ``denoise`` (``"fast"`` | ``"accurate"`` | ``"none"``, optional, default
+    ``"fast"``): OpenImageDenoise prefilter of the shaded render, or none.
+    ``engine`` (``"cycles"`` | ``"eevee"``, optional, default ``"cycles"``):
+    engine of the shaded RGB; the peel maps always come from Cycles.
+    ``device`` (``"cpu"`` | ``"cuda"`` | ``"optix"`` | ``"auto"``, optional,
+    default ``"cpu"``): Cycles device; ``auto`` tries OptiX, then CUDA, then
+    the CPU; a named GPU kind that is absent fails the job.
+    ``rgb`` (bool, optional, default true): render the shaded RGB
+    (``rgb_<view>.exr``); false writes only the peel maps.
+    ``peel_mode`` (``"two_pass"`` | ``"per_layer"``, optional, default
+    ``"two_pass"``): ``two_pass`` is the production peel (two renders per
+    view); ``per_layer`` is the naive one-render-per-layer baseline of
+    ``benchmarks/view_phases.py`` (``blender_scripts/baseline_peel.py``),
+    same maps, much slower.
+    ``clip_start`` (number > 0, mesh units): camera near clip.
+    ``clip_end`` (number > clip_start, mesh units): camera far clip.
+``world`` (object, optional, default ``{}``): the constant world background.
+    ``color`` (3 numbers, linear RGB, optional, default ``[1, 1, 1]``).
+    ``strength`` (number >= 0, optional, default 0.5).
+``views`` (non-empty list of objects, required), each:
+    ``index`` (int, 0..10**8): view number; names the outputs
+    (``rgb_<4-digit index>.exr``, ``peel_<4-digit index>.exr``).
+    ``K`` (3x3 numbers, pixels): OpenCV intrinsics, pixel centres at
+    integers; ``fx = fy >= 1``, no skew, last row ``0 0 1``, principal point
+    within ``[-0.5, width - 0.5] x [-0.5, height - 0.5]``.
+    ``world_to_camera`` (4x4 numbers, mesh units): rigid transform from the
+    world to the OpenCV camera (x right, y down, z forward), last row
+    ``0 0 0 1``.
+    ``lights`` (list, optional, default ``[]``): area lights of this view's
+    shaded render, each ``matrix_world`` (4x4 numbers: the Blender light
+    object's transform in world coordinates, emitting along its local -z),
+    ``energy`` (number >= 0, watts), ``size`` (number >= 0, mesh units: side of
+    the square area light), ``color`` (3 numbers, linear RGB, optional,
+    default ``[1, 1, 1]``).
+``raw_dir`` (str, required): folder (created if missing) where the worker
+    writes ``rgb_*.exr`` and ``peel_*.exr`` (see ``blender_scripts/worker.py``).
+
+Render threads, core pinning and memory limits are not part of a job (they
+change speed, not images): the worker takes them from the environment
+(``SHAPENETCOCO_THREADS``, ``SHAPENETCOCO_PIN_CORES``, ``SHAPENETCOCO_MEMORY_MB``).
+
+``check_job(job)`` raises ``JobError`` naming the first field that is missing,
+of the wrong type or out of range, so a hand-edited or corrupted job fails
+with a clear message instead of a Blender traceback or a silent wrong render.
+Unknown keys are ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+JOB_VERSION = 1
+
+DEVICES = ("cpu", "cuda", "optix", "auto")
+ENGINES = ("cycles", "eevee")
+DENOISERS = ("fast", "accurate", "none")
+PEEL_MODES = ("two_pass", "per_layer")
+
+
+class JobError(ValueError):
+    pass
+
+
+def _number(job_field: str, value, lo=-math.inf, hi=math.inf, integer=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise JobError(f"{job_field}: expected a number, got {value!r}")
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise JobError(f"{job_field}: {value!r} is outside [{lo}, {hi}]")
+    if integer and int(value) != value:  # finite here: int() cannot fail
+        raise JobError(f"{job_field}: expected an integer, got {value!r}")
+    return value
+
+
+def _matrix(job_field: str, value, rows: int, cols: int):
+    if not isinstance(value, list) or len(value) != rows or any(
+            not isinstance(r, list) or len(r) != cols for r in value):
+        raise JobError(f"{job_field}: expected a {rows}x{cols} list of lists")
+    for i, row in enumerate(value):
+        for j, x in enumerate(row):
+            _number(f"{job_field}[{i}][{j}]", x)
+    return value
+
+
+def _vector3(job_field: str, value):
+    if not isinstance(value, list) or len(value) != 3:
+        raise JobError(f"{job_field}: expected 3 numbers")
+    for i, x in enumerate(value):
+        _number(f"{job_field}[{i}]", x)
+    return value
+
+
+def _get(mapping, key, where):
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise JobError(f"{where}{key}: missing")
+    return mapping[key]
+
+
+def check_job(job) -> None:
+    if not isinstance(job, dict):
+        raise JobError("job: expected a JSON object")
+    if _get(job, "version", "") != JOB_VERSION:
+        raise JobError(f"version: unsupported job version {job.get('version')!r} (expected {JOB_VERSION})")
+    path = _get(_get(job, "mesh", ""), "path", "mesh.")
+    if not isinstance(path, str) or not os.path.isfile(path):
+        raise JobError(f"mesh.path: {path!r} is not a file")
+    nocs = _get(job, "nocs", "")
+    _vector3("nocs.centre", _get(nocs, "centre", "nocs."))
+    _number("nocs.diagonal", _get(nocs, "diagonal", "nocs."), lo=1e-12)
+    render = _get(job, "render", "")
+    width = _number("render.width", _get(render, "width", "render."), 1, 16384, integer=True)
+    height = _number("render.height", _get(render, "height", "render."), 1, 16384, integer=True)
+    _number("render.samples", _get(render, "samples", "render."), 1, 65536, integer=True)
+    _number("render.layers", _get(render, "layers", "render."), 1, 64, integer=True)
+    _number("render.seed", _get(render, "seed", "render."), 0, 2**32 - 1, integer=True)
+    _number("render.max_bounces", render.get("max_bounces", 3), 0, 1024, integer=True)
+    if render.get("device", "cpu") not in DEVICES:
+        raise JobError(f"render.device: {render.get('device')!r} is not cpu, cuda, optix or auto")
+    if render.get("engine", "cycles") not in ENGINES:
+        raise JobError(f"render.engine: {render.get('engine')!r} is not cycles or eevee")
+    if render.get("denoise", "fast") not in DENOISERS:
+        raise JobError(f"render.denoise: {render.get('denoise')!r} is not fast, accurate or none")
+    if not isinstance(render.get("rgb", True), bool):
+        raise JobError(f"render.rgb: expected true or false, got {render.get('rgb')!r}")
+    if render.get("peel_mode", "two_pass") not in PEEL_MODES:
+        raise JobError(f"render.peel_mode: {render.get('peel_mode')!r} is not two_pass or per_layer")
+    near = _number("render.clip_start", _get(render, "clip_start", "render."), 1e-12)
+    _number("render.clip_end", _get(render, "clip_end", "render."), near * (1 + 1e-9))
+    world = job.get("world", {})
+    if not isinstance(world, dict):
+        raise JobError("world: expected a JSON object")
+    if "color" in world:
+        _vector3("world.color", world["color"])
+    if "strength" in world:
+        _number("world.strength", world["strength"], 0)
+    views = _get(job, "views", "")
+    if not isinstance(views, list) or not views:
+        raise JobError("views: expected a non-empty list")
+    for n, view in enumerate(views):
+        where = f"views[{n}]."
+        _number(where + "index", _get(view, "index", where), 0, 10**8, integer=True)
+        K = _matrix(where + "K", _get(view, "K", where), 3, 3)
+        if K[0][0] < 1 or abs(K[0][0] - K[1][1]) > 1e-9 * K[0][0] or K[0][1] != 0 or K[2] != [0, 0, 1]:
+            raise JobError(f"{where}K: expected fx = fy >= 1, no skew, last row 0 0 1")
+        if not (-0.5 <= K[0][2] <= width - 0.5 and -0.5 <= K[1][2] <= height - 0.5):
+            raise JobError(f"{where}K: principal point outside the image")
+        T = _matrix(where + "world_to_camera", _get(view, "world_to_camera", where), 4, 4)
+        R = [row[:3] for row in T[:3]]
+        for i in range(3):
+            for j in range(3):
+                dot = sum(R[i][k] * R[j][k] for k in range(3))
+                if abs(dot - (1.0 if i == j else 0.0)) > 1e-6:
+                    raise JobError(f"{where}world_to_camera: not a rigid transform")
+        if T[3] != [0, 0, 0, 1]:
+            raise JobError(f"{where}world_to_camera: last row must be 0 0 0 1")
+        lights = view.get("lights", [])
+        if not isinstance(lights, list):
+            raise JobError(f"{where}lights: expected a list")
+        for m, light in enumerate(lights):
+            lw = f"{where}lights[{m}]."
+            _matrix(lw + "matrix_world", _get(light, "matrix_world", lw), 4, 4)
+            _number(lw + "energy", _get(light, "energy", lw), 0)
+            _number(lw + "size", _get(light, "size", lw), 0)
+            if "color" in light:
+                _vector3(lw + "color", light["color"])
+    raw = _get(job, "raw_dir", "")
+    if not isinstance(raw, str) or not raw:
+        raise JobError("raw_dir: expected a folder path")

@@ -1,0 +1,205 @@
+"""Command-line values checked and turned into settings; every error names its option.
+
+``ArgError(option, message)`` is what the CLI prints as one line, with exit code 2,
+before any work starts.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from . import catalog, contract
+from .settings import RenderSettings, RunSettings
+
+
+class ArgError(Exception):
+    def __init__(self, arg: str, message: str):
+        super().__init__(f"{arg}: {message}")
+
+
+def parse_range(arg: str, text: str | None) -> list[float] | None:
+    """``"LO,HI"`` or one number (LO = HI) -> [lo, hi]; None stays None."""
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise ArgError(arg, f"expected 'LO,HI' or one number, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise ArgError(arg, f"expected finite numbers, got {text!r}")
+    if len(values) == 1:
+        values = values * 2
+    if len(values) != 2 or values[0] > values[1]:
+        raise ArgError(arg, f"expected 'LO,HI' with LO <= HI, got {text!r}")
+    return values
+
+
+def parse_gpus(text: str | None) -> list[int]:
+    if not text:
+        return []
+    try:
+        gpus = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise ArgError("--gpus", f"expected indices like 0,1, got {text!r}") from None
+    if any(g < 0 for g in gpus):
+        raise ArgError("--gpus", "indices must be >= 0")
+    return gpus
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ArgError("--shard", f"expected I/N like 0/4, got {text!r}") from None
+    if not (count >= 1 and 0 <= index < count):
+        raise ArgError("--shard", f"expected 0 <= I < N, got {text!r}")
+    return index, count
+
+
+def parse_workers(text: str) -> int | None:
+    """``--workers``: a count from 1 to 256, or None for auto."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        workers = int(text)
+    except ValueError:
+        raise ArgError("--workers", f"must be a number or auto, got {text!r}") from None
+    if not 1 <= workers <= 256:
+        raise ArgError("--workers", f"must be between 1 and 256, got {workers}")
+    return workers
+
+
+def check_out(out: Path) -> None:
+    """OUT is a folder (or can be created) that generate may write, with nothing in its way."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ArgError("OUT", f"{out} exists and is not a folder")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise ArgError("OUT", f"parent folder {parent} does not exist (create it first)")
+    target = out if out.exists() else parent
+    if not os.access(target, os.W_OK):
+        raise ArgError("OUT", f"{target} is not writable (read-only file system or permissions)")
+    for name in contract.FOLDERS:
+        if (out / name).exists() and not (out / name).is_dir():
+            raise ArgError("OUT", f"{out / name} is a file where generate keeps a folder; move it away")
+    for name in contract.FILES:
+        if (out / name).is_dir():
+            raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
+
+
+def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,
+                    samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
+                    seed: int = 0, half: bool = False, engine: str = "cycles") -> RenderSettings:
+    """The variant's preset with every option given on the command line applied and checked.
+
+    A new image size scales the preset's intrinsics unless ``focal``/``cx``/``cy`` are given.
+    Source, background and split are filled in later (``sources/select.py``).
+    """
+    if variant not in catalog.preset_names():
+        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
+    try:
+        preset = catalog.load_preset(variant)
+    except ValueError as exc:
+        raise ArgError("--variant", str(exc)) from None
+    config = dict(preset)
+    base_w, base_h = preset["width"], preset["height"]
+    if width is not None or height is not None:
+        width = width if width is not None else round(base_w * (height / base_h))
+        height = height if height is not None else round(base_h * (width / base_w))
+        if not (8 <= width <= 16384):
+            raise ArgError("--width", f"must be between 8 and 16384 pixels, got {width}")
+        if not (8 <= height <= 16384):
+            raise ArgError("--height", f"must be between 8 and 16384 pixels, got {height}")
+        scale = width / base_w
+        config.update(width=width, height=height, fx=preset["fx"] * scale, fy=preset["fy"] * scale,
+                      cx=(preset["cx"] + 0.5) * scale - 0.5, cy=(preset["cy"] + 0.5) * (height / base_h) - 0.5)
+    for arg, value in (("--focal", focal), ("--cx", cx), ("--cy", cy)):
+        if value is not None and not math.isfinite(value):
+            raise ArgError(arg, f"must be a finite number, got {value}")
+    if focal is not None:
+        if not focal >= 1:
+            raise ArgError("--focal", f"must be at least 1 pixel, got {focal}")
+        config.update(fx=focal, fy=focal)
+    if cx is not None:
+        config["cx"] = cx
+    if cy is not None:
+        config["cy"] = cy
+    if not (-0.5 <= config["cx"] <= config["width"] - 0.5):
+        raise ArgError("--cx", f"principal point {config['cx']} is outside the image")
+    if not (-0.5 <= config["cy"] <= config["height"] - 0.5):
+        raise ArgError("--cy", f"principal point {config['cy']} is outside the image")
+    for arg, value, lo, hi, key in (("--views", views, 1, 10000, "views"), ("--samples", samples, 1, 65536, "samples"),
+                                    ("--layers", layers, 1, 64, "layers")):
+        if value is not None:
+            if not (lo <= value <= hi):
+                raise ArgError(arg, f"must be between {lo} and {hi}, got {value}")
+            config[key] = value
+    if denoise is not None:
+        config["denoise"] = denoise
+    for arg, text, key in (("--distance", distance, "distance"), ("--elevation", elevation, "elevation"),
+                           ("--azimuth", azimuth, "azimuth")):
+        value = parse_range(arg, text)
+        if value is not None:
+            config[key] = value
+    if config["distance"][0] <= 0.5:
+        raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object)")
+    if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
+        raise ArgError("--elevation", "must lie within [-90, 90] degrees")
+    if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
+        raise ArgError("--azimuth", "must lie within [-360, 360] degrees")
+    try:
+        return RenderSettings.from_preset(config, seed=seed, half=bool(half), engine=engine)
+    except (TypeError, ValueError) as exc:
+        raise ArgError("--variant", f"preset {variant!r} is malformed ({exc})") from None
+
+
+def run_options(out: Path, timeout: float, memory_limit: int | None, threads: int | None, no_pin: bool,
+                device: str, gpus: str | None, executor: str, ray_address: str | None, shard: str | None,
+                progress: bool) -> RunSettings:
+    """The run settings as given; workers and threads are sized later (:func:`size_run`)."""
+    if not (timeout > 0 and math.isfinite(timeout)):
+        raise ArgError("--timeout", f"must be > 0 seconds, got {timeout}")
+    if memory_limit is not None and memory_limit < 256:
+        raise ArgError("--memory-limit", f"must be at least 256 MB, got {memory_limit}")
+    if threads is not None and not 1 <= threads <= 1024:
+        raise ArgError("--threads", f"must be between 1 and 1024, got {threads}")
+    if executor == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ArgError("--executor", "ray is not installed: pip install -e '.[ray]'") from None
+    elif ray_address:
+        raise ArgError("--ray-address", "only with --executor ray")
+    return RunSettings(out=Path(out), workers=0, threads=threads or 0, pin=not no_pin, timeout=float(timeout),
+                       memory_limit_mb=memory_limit, device=device, gpus=tuple(parse_gpus(gpus)),
+                       executor=executor, ray_address=ray_address, shard=parse_shard(shard), progress=progress)
+
+
+def size_run(run: RunSettings, workers: int | None, todo: int, found_gpus: int) -> RunSettings:
+    """Workers and threads for ``todo`` instances left (``workers`` None: auto; README "Scale")."""
+    from .executors import auto_workers, usable_cores
+
+    gpus = list(run.gpus)
+    threads = run.threads or None
+    if workers is None and run.executor == "ray":  # auto: one one-thread actor per cluster CPU
+        threads = threads or 1
+        workers = 0
+    elif workers is None:
+        if found_gpus > 1 and not gpus:  # auto: one worker on each GPU
+            gpus = visible_gpus(found_gpus)
+        workers = auto_workers(todo, gpus, gpu_render=found_gpus > 0, threads=threads,
+                               memory_limit_mb=run.memory_limit_mb)
+    threads = threads or max(1, usable_cores() // (workers or 1))
+    return run.replace(workers=workers, threads=threads, gpus=tuple(gpus))
+
+
+def visible_gpus(count: int) -> list:
+    """The first ``count`` GPUs as CUDA_VISIBLE_DEVICES names them (a scheduler's allocation,
+    possibly UUIDs), else the indices 0..count-1; worker k gets entry k % count."""
+    visible = [g.strip() for g in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if g.strip()]
+    return visible[:count] if visible else list(range(count))

@@ -1,0 +1,115 @@
+"""Typed settings of a run, split by what they change.
+
+- :class:`RenderSettings`: everything that shapes the data. It is recorded as the
+  ``"config"`` of ``dataset.json`` (:meth:`RenderSettings.record`), a resumed run must
+  match it, and it alone (with the instance key) decides every job.
+- :class:`RunSettings`: how a run goes (workers, threads, pinning, timeout, device,
+  executor, shard). It may change between runs of one dataset and is never recorded
+  in the dataset, only in ``.logs/runs.jsonl``.
+
+Both are frozen: built once from the command line (``options.py``), then only read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .cameras import Intrinsics
+
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """What shapes the data. Units: pixels for the camera, degrees for angles, bounding-box
+    diagonals for ``distance``; every field is recorded in ``dataset.json``."""
+
+    variant: str                 # preset name (manifests/variants/<variant>.json)
+    views: int                   # views per instance
+    width: int                   # image size, pixels
+    height: int
+    fx: float                    # pinhole intrinsics, pixels; OpenCV: pixel centres at integers
+    fy: float
+    cx: float
+    cy: float
+    azimuth: Range               # camera azimuth [lo, hi), degrees
+    elevation: Range             # camera elevation [lo, hi), degrees
+    distance: Range              # camera distance [lo, hi), bounding-box diagonals (lo == hi: fixed)
+    jitter: float                # look-at offset, fraction of the room the bounding sphere leaves
+    samples: int                 # Cycles samples of the shaded RGB render
+    denoise: str                 # OpenImageDenoise prefilter: fast | accurate | none
+    max_bounces: int             # Cycles light bounces of the RGB render
+    layers: int                  # peeling layers written besides the first and last hit
+    world: dict                  # {"color": [r, g, b], "strength": s} of the world shader
+    light_variation: float       # sigma of the lights' random direction and log-energy
+    lights: tuple[dict, ...]     # camera-relative area lights: direction, energy, size, distance
+    background: dict = field(default_factory=lambda: {"kind": "white"})  # the source, described
+    seed: int = 0                # seed of every random choice
+    half: bool = False           # half floats in Layers.exr
+    engine: str = "cycles"       # renderer of the RGB images: cycles | eevee
+    source: dict = field(default_factory=lambda: {"kind": "procedural"})  # where the meshes come from
+    split: dict = field(default_factory=dict)   # how instances were assigned to splits
+
+    @classmethod
+    def from_preset(cls, preset: dict, **overrides: Any) -> "RenderSettings":
+        """Settings from a preset dict (``catalog.load_preset``) with fields replaced."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(preset) - known)
+        if unknown:
+            raise ValueError(f"preset {preset.get('variant')!r} has unknown keys: {', '.join(unknown)}")
+        values = dict(preset, **overrides)
+        for key in ("azimuth", "elevation", "distance"):
+            values[key] = tuple(values[key])
+        values["lights"] = tuple(dict(light) for light in values.get("lights", ()))
+        if isinstance(values.get("background"), str):  # a preset names its default source
+            values["background"] = {"kind": values["background"]}
+        return cls(**values)
+
+    @classmethod
+    def from_record(cls, record: dict) -> "RenderSettings":
+        """The settings recorded in a dataset.json's ``"config"``."""
+        return cls.from_preset(record)
+
+    def replace(self, **changes: Any) -> "RenderSettings":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(int(self.width), int(self.height), float(self.fx), float(self.fy),
+                          float(self.cx), float(self.cy))
+
+    def record(self) -> dict:
+        """JSON-able dict: ``dataset.json``'s ``"config"``."""
+        out = dataclasses.asdict(self)
+        for key in ("azimuth", "elevation", "distance", "lights"):
+            out[key] = list(out[key])
+        return out
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How a run goes; nothing here changes a file of the dataset."""
+
+    out: Path
+    workers: int = 1                  # Blender processes (local) or actors (Ray; 0: one per cluster CPU)
+    threads: int = 1                  # Cycles threads per worker
+    pin: bool = True                  # pin local workers to cores of their own when they fit
+    timeout: float = 900.0            # seconds per instance's Blender phase
+    memory_limit_mb: int | None = None  # address-space cap per worker
+    device: str = "cpu"               # cpu | cuda | optix | auto
+    gpus: tuple = ()                  # GPU names/indices, one per local worker in turn
+    executor: str = "local"           # local | ray
+    ray_address: str | None = None
+    shard: tuple[int, int] | None = None  # (index, count) of --shard I/N
+    progress: bool = True
+
+    def replace(self, **changes: Any) -> "RunSettings":
+        return dataclasses.replace(self, **changes)
+
+    def log_record(self) -> dict:
+        """What ``.logs/runs.jsonl`` keeps of a run."""
+        return {"workers": self.workers, "threads": self.threads, "pin": self.pin, "executor": self.executor,
+                "device": self.device}

@@ -1,0 +1,148 @@
+"""Source selection: which instances a run renders, on which backgrounds, in which split.
+
+``select(...)`` turns the source options of ``generate`` into a :class:`Selection`;
+every error is an ``options.ArgError`` naming the option.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from .. import catalog, splits
+from ..options import ArgError
+from . import meshfolder, shapenet
+from .items import MeshItem
+
+BUILTIN_BACKGROUNDS = ("panoramas", "skimage", "white")
+
+
+@dataclass
+class Selection:
+    """What a run renders: ``items``, their ``split_of`` (key -> split), the opened background
+    source(s) (None: white; a dict: one per category), and how each was chosen (recorded
+    in dataset.json: ``source``, ``split``)."""
+
+    items: list[MeshItem]
+    categories: list[catalog.Category]
+    split_of: dict[str, str]
+    background: object
+    source: dict
+    split: dict
+    warnings: list[str]
+
+
+def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tuple[list, list, dict]:
+    """(items, categories, source description) of ``--shapenet``, ``--meshes`` or the embedded default."""
+    if limit is not None and limit < 1:
+        raise ArgError("--limit", f"must be >= 1, got {limit}")
+    if shapenet_dir is not None and mesh_dir is not None:
+        raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
+    items: list[MeshItem] = []
+    if mesh_dir is not None:
+        if not Path(mesh_dir).is_dir():
+            raise ArgError("--meshes", f"{mesh_dir} is not a folder")
+        if not category:
+            raise ArgError("--category", "required with --meshes (e.g. --category chairs)")
+        try:
+            cat = catalog.resolve_category(category)
+        except ValueError as exc:
+            raise ArgError("--category", str(exc)) from None
+        items = meshfolder.list_models(Path(mesh_dir), cat, limit)
+        if not items:
+            raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
+        return items, [cat], {"kind": "meshes", "root": str(Path(mesh_dir).resolve()), "category": cat.name}
+    try:
+        cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
+    except ValueError as exc:
+        raise ArgError("--categories", str(exc)) from None
+    cats = list({c.synset: c for c in cats}.values())  # "cars,car" is one category
+    if not cats:
+        raise ArgError("--categories", "no category given")
+    if shapenet_dir is not None:
+        if not Path(shapenet_dir).is_dir():
+            raise ArgError("--shapenet", f"{shapenet_dir} is not a folder")
+        try:
+            version = shapenet.detect_version(Path(shapenet_dir), [c.synset for c in cats])
+        except ValueError as exc:
+            raise ArgError("--shapenet", str(exc)) from None
+        for cat in cats:
+            items += shapenet.list_models(Path(shapenet_dir), cat, limit)
+        return items, cats, {"kind": "shapenet", "root": str(Path(shapenet_dir).resolve()), "version": version}
+    known = catalog.procedural_names()
+    for cat in cats:
+        if cat.name not in known:
+            raise ArgError("--categories", f"the embedded default has only {', '.join(known)}; "
+                           f"use --shapenet or --meshes for {cat.name}")
+    from . import procedural
+
+    n = limit if limit is not None else 4
+    for cat in cats:
+        for index in range(n):
+            items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
+                                  procedural=(cat.name, index, seed)))
+    return items, cats, {"kind": "procedural"}
+
+
+def open_backgrounds(kind: str, coco_annotations, cats: list) -> object:
+    """The background source of ``--backgrounds`` (None for white; with COCO annotations one
+    source per category, each avoiding the photos that show it)."""
+    from . import backgrounds as bgmod
+
+    if coco_annotations is not None and not Path(coco_annotations).is_file():
+        raise ArgError("--coco-annotations", f"{coco_annotations} is not a file")
+    if kind not in BUILTIN_BACKGROUNDS and not Path(kind).is_dir():
+        raise ArgError("--backgrounds", f"{kind} is not a folder (or panoramas, skimage, white)")
+    if coco_annotations is not None and kind in BUILTIN_BACKGROUNDS:
+        raise ArgError("--coco-annotations", "needs --backgrounds with a COCO images folder")
+    try:
+        if coco_annotations is not None:
+            return {c.name: bgmod.open_source(kind, coco_annotations=coco_annotations,
+                                              exclude_names=c.coco_names) for c in cats}
+        return None if kind == "white" else bgmod.open_source(kind)
+    except bgmod.BackgroundError as exc:
+        raise ArgError("--backgrounds", str(exc)) from None
+
+
+def parse_fractions(split_text: str) -> tuple[float, float, float]:
+    try:
+        return splits.parse_fractions(split_text)
+    except splits.SplitError as exc:
+        raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
+
+
+def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[list, dict, dict, list[str]]:
+    """(items kept, key -> split, split description, warnings) of ``--split`` or ``--split-file``."""
+    fractions = parse_fractions(split_text)
+    keys = [i.key for i in items]
+    if split_file is None:
+        return (items, splits.assign_by_hash(keys, fractions),
+                {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}, [])
+    if not Path(split_file).is_file():
+        raise ArgError("--split-file", f"{split_file} is not a file")
+    try:
+        mapping = splits.read_split_file(Path(split_file))
+    except (splits.SplitError, UnicodeDecodeError) as exc:
+        raise ArgError("--split-file", str(exc)) from None
+    split_of = splits.assign_from_file(keys, mapping)
+    items = [i for i in items if i.key in split_of]
+    if not items:
+        raise ArgError("--split-file", "names none of the instances found")
+    known = set(keys) | {k.split("/", 1)[1] for k in keys}
+    unknown = sorted(k for k in mapping if k not in known)
+    warnings = [f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
+                f"(first: {unknown[0]}); they are ignored"] if unknown else []
+    desc = {"file": str(Path(split_file).resolve()),
+            "sha256": hashlib.sha256(Path(split_file).read_bytes()).hexdigest()}
+    return items, split_of, desc, warnings
+
+
+def select(shapenet_dir, mesh_dir, category, categories, limit, seed, backgrounds, coco_annotations,
+           split_text, split_file) -> Selection:
+    """Everything ``generate`` renders, checked, in the order of the options' errors."""
+    parse_fractions(split_text)  # before scanning a large source tree
+    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed)
+    background = open_backgrounds(backgrounds, coco_annotations, cats)
+    items, split_of, split, warnings = assign_splits(items, split_text, split_file)
+    return Selection(items, cats, split_of, background, source, split, warnings)

@@ -1,0 +1,108 @@
+"""The layout rules of the package, checked on its source (no Blender, no imports run).
+
+- no import cycle inside ``shapenetcoco/`` (imports inside functions count too);
+- only ``shapenetcoco/model/`` and the CLI import the optional reference model;
+- the package never imports bpy; Blender code lives in ``blender_scripts/``;
+- no module over 500 lines unless its docstring says why ("long because").
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PACKAGE = ROOT / "shapenetcoco"
+MAX_LINES = 500
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def modules() -> dict[str, Path]:
+    return {module_name(p): p for p in PACKAGE.rglob("*.py")}
+
+
+def imported(path: Path, name: str, known: set[str]) -> set[str]:
+    """Package modules that ``path`` (module ``name``) imports anywhere in its body."""
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[:len(base) - (node.level - 1)]
+                prefix = ".".join(base + ([node.module] if node.module else []))
+            else:
+                prefix = node.module or ""
+            # "from . import x" and "from .pkg import mod" name modules; "from .mod import f" names mod
+            targets = [f"{prefix}.{a.name}" if f"{prefix}.{a.name}" in known else prefix for a in node.names]
+        else:
+            continue
+        found |= {t for t in targets if t in known and t != name}
+    return found
+
+
+def graph() -> dict[str, set[str]]:
+    mods = modules()
+    known = set(mods)
+    return {name: imported(path, name, known) for name, path in mods.items()}
+
+
+def test_no_import_cycle():
+    edges = graph()
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = 1
+        for nxt in sorted(edges[node]):
+            if state.get(nxt) == 1:
+                cycles.append(stack[stack.index(nxt):] + [nxt] if nxt in stack else [node, nxt])
+            elif nxt not in state:
+                visit(nxt, stack + [nxt])
+        state[node] = 2
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [node])
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_the_walk_sees_imports():
+    """The checker itself: it must find edges we know exist (so an empty graph cannot pass)."""
+    edges = graph()
+    assert "shapenetcoco.contract" in edges["shapenetcoco.composite"]
+    assert "shapenetcoco.build" in edges["shapenetcoco.executors"]
+    assert "shapenetcoco.dlt" in edges["shapenetcoco.verify.geometry"]
+
+
+def test_only_model_and_cli_import_the_model():
+    offenders = [(a, b) for a, targets in graph().items() for b in targets
+                 if b.startswith("shapenetcoco.model") and not a.startswith("shapenetcoco.model")
+                 and a != "shapenetcoco.cli"]
+    assert not offenders, f"modules outside model/ that import it: {offenders}"
+
+
+def test_package_never_imports_bpy():
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in ("bpy", "mathutils") for n in names), f"{path} imports bpy"
+
+
+def test_modules_are_small():
+    long = []
+    for path in list(PACKAGE.rglob("*.py")) + list((ROOT / "blender_scripts").glob("*.py")):
+        lines = len(path.read_text().splitlines())
+        doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+        if lines > MAX_LINES and "long because" not in doc.lower():
+            long.append(f"{path.relative_to(ROOT)}: {lines} lines")
+    assert not long, "modules over 500 lines without a reason in their docstring:\n" + "\n".join(long)
