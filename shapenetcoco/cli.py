@@ -85,7 +85,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .executors import make_executor
     from .generate import DatasetBusy, DatasetMismatch, Generator
-    from .sources.select import select
+    from .sources.select import describe_background, select
 
     try:
         workers = options.parse_workers(workers_text)
@@ -104,10 +104,9 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         if run.shard is not None:
             index, count = run.shard
             items = [i for i in items if splits.shard_of(i.key, count) == index]
+        settings = settings.replace(source=chosen.source, background=describe_background(chosen.background),
+                                    split=chosen.split)
         gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress)
-        settings = settings.replace(source=chosen.source, background=gen.background_description() or
-                                    {"kind": "white"}, split=chosen.split)
-        gen.settings = settings
         done = gen.prepare_out()
         run = options.size_run(run, workers, len([i for i in items if i.key not in done]), found_gpus)
         runner = make_executor(run, Path(out) / contract.LOGS_DIR)

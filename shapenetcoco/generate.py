@@ -265,15 +265,9 @@ class Generator:
         """What every build of this run needs (picklable; the opened background travels along
         only within this process)."""
         return BuildSpec(out=str(self.out), render=self.settings, split_of=dict(self.split_of),
-                         device=run.device, timeout=run.timeout, background=self.background_description(),
+                         device=run.device, timeout=run.timeout,
+                         background=None if self.background is None else self.settings.background,
                          opened=self.background)
-
-    def background_description(self) -> dict | None:
-        if self.background is None:
-            return None
-        if isinstance(self.background, dict):
-            return {"per_category": {name: b.describe() for name, b in sorted(self.background.items())}}
-        return self.background.describe()
 
     def run(self, executor, run: RunSettings) -> Summary:
         """Build every unfinished instance with ``executor`` (``executors.LocalExecutor`` or

@@ -112,6 +112,15 @@ def parse_fractions(split_text: str) -> tuple[float, float, float]:
         raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
 
 
+def describe_background(background) -> dict:
+    """How an opened background (None, a source, or one source per category) is recorded."""
+    if background is None:
+        return {"kind": "white"}
+    if isinstance(background, dict):
+        return {"per_category": {name: b.describe() for name, b in sorted(background.items())}}
+    return background.describe()
+
+
 def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[list, dict, dict, list[str]]:
     """(items kept, key -> split, split description, warnings) of ``--split`` or ``--split-file``."""
     fractions = parse_fractions(split_text)
