@@ -97,7 +97,14 @@ def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
 
 
 def source_record(item: MeshItem) -> str | dict:
-    return str(Path(item.path).resolve()) if item.path else {"procedural": list(item.procedural)}
+    """The manifest's ``source``: the mesh file (``--meshes``), ``{"kind": "shapenet", "path",
+    "root", "version"}`` (``--shapenet``), or ``{"procedural": [category, index, seed]}``."""
+    if item.procedural is not None:
+        return {"procedural": list(item.procedural)}
+    path = str(Path(item.path).resolve())
+    if item.root is None:
+        return path
+    return {"kind": "shapenet", "path": path, "root": str(Path(item.root).resolve()), "version": item.version}
 
 
 def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
@@ -118,8 +125,8 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     for warning in mesh.warnings:
         warn(f"warning: {item.key}: {warning}")
     for view_meta in meta:
-        for warning in view_meta.get("background_warnings", ()):
-            warn(f"warning: {item.key}: background skipped: {warning}")
+        for warning in view_meta["warnings"]:
+            warn(f"warning: {item.key}: {warning}")
     job_path = partial / "job.json"
     job_path.write_text(json.dumps(job, indent=1))
     t1 = time.perf_counter()

@@ -7,13 +7,17 @@ Conventions (the data contract, README "Cameras"):
   camera x right, y down, z forward; ``x_cam = R @ x_world + t``.
 - ``K`` is 3x3 with pixel centres at integer coordinates (OpenCV): pixel
   (row v, column u) sees the ray ``K^-1 [u, v, 1]``.
-- "position"/"rotation" (the keys of the original CameraPose.json) use Unity's
-  left-handed frames: Unity world = model frame with z negated
-  (``S = diag(1, 1, -1)``), Unity camera = x right, y up, z forward
+- "position"/"rotation" (the only keys of CameraPose.json) follow the original
+  X-NOCS data, as the authors' readers take them (tk3dv
+  ``CameraExtrinsics.deserialize``, xnocs ``NOCSEval``): Unity's left-handed world
+  is the NOCS-centred frame with x negated, ``u = S @ (x_world - centre) / diagonal``
+  with ``S = diag(-1, 1, 1)`` (object at the origin, unit bounding-box diagonal:
+  the ``nocs - 0.5`` coordinates); Unity camera = x right, y up, z forward
   (``C = diag(1, -1, 1)`` from OpenCV's camera axes). "position" is the camera
-  centre in Unity world coordinates, ``S @ c``; "rotation" is the unit
-  quaternion (w, x, y, z) of the camera-to-world rotation in Unity frames,
-  ``S @ R_c2w @ C`` (a proper rotation, since both flips have determinant -1).
+  centre in Unity world coordinates; "rotation" is the unit quaternion
+  (w, x, y, z) of the camera-to-world rotation in Unity frames,
+  ``S @ R_c2w @ C`` (a proper rotation: both flips have determinant -1).
+  README "Cameras" derives what the authors' readers recover from it.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-UNITY_WORLD = np.diag([1.0, 1.0, -1.0])
+UNITY_WORLD = np.diag([-1.0, 1.0, 1.0])
 UNITY_CAMERA = np.diag([1.0, -1.0, 1.0])
 
 
@@ -122,22 +126,24 @@ def quaternion_to_matrix(q) -> np.ndarray:
     ])
 
 
-def to_unity(world_to_camera: np.ndarray) -> dict:
-    """The original CameraPose.json keys ("position" {x,y,z}, "rotation" {w,x,y,z})."""
+def to_unity(world_to_camera: np.ndarray, centre, diagonal: float) -> dict:
+    """CameraPose.json: {"position": {x, y, z}, "rotation": {w, x, y, z}} of an OpenCV
+    (4, 4) ``world_to_camera`` in the model frame, for the instance's NOCS transform
+    (``centre`` (3,), ``diagonal``, model units)."""
     c2w = invert_rigid(np.asarray(world_to_camera, dtype=np.float64))
-    position = UNITY_WORLD @ c2w[:3, 3]
+    position = UNITY_WORLD @ ((c2w[:3, 3] - np.asarray(centre, dtype=np.float64)) / float(diagonal))
     q = matrix_to_quaternion(UNITY_WORLD @ c2w[:3, :3] @ UNITY_CAMERA)
     return {"position": dict(zip("xyz", map(float, position))),
             "rotation": dict(zip("wxyz", map(float, q)))}
 
 
-def from_unity(pose: dict) -> np.ndarray:
-    """(4, 4) OpenCV world_to_camera from the original "position"/"rotation" keys."""
+def from_unity(pose: dict, centre, diagonal: float) -> np.ndarray:
+    """(4, 4) OpenCV world_to_camera in the model frame from CameraPose.json's keys."""
     p = np.array([pose["position"][k] for k in "xyz"], dtype=np.float64)
     q = [pose["rotation"][k] for k in "wxyz"]
     c2w = np.eye(4)
     c2w[:3, :3] = UNITY_WORLD @ quaternion_to_matrix(q) @ UNITY_CAMERA
-    c2w[:3, 3] = UNITY_WORLD @ p
+    c2w[:3, 3] = (UNITY_WORLD @ p) * float(diagonal) + np.asarray(centre, dtype=np.float64)
     return invert_rigid(c2w)
 
 

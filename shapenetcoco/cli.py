@@ -31,8 +31,11 @@ def main() -> None:
 
 @main.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--shapenet", "shapenet_dir", type=click.Path(path_type=Path),
-              help="ShapeNetCore v1 or v2 folder (layout detected).")
+@click.option("--shapenet", "shapenet_dir", multiple=True, metavar="[CATEGORIES=]DIR",
+              help="ShapeNetCore v1 or v2 folder (layout detected per root). Repeatable: CATEGORIES=DIR "
+                   "takes those categories (comma-separated) from DIR, a plain DIR (at most one) the rest "
+                   "of --categories; e.g. --shapenet cars=/data/ShapeNetCore.v2 "
+                   "--shapenet airplanes,chairs=/data/ShapeNetCore.v1.")
 @click.option("--meshes", "mesh_dir", type=click.Path(path_type=Path),
               help="Any folder tree of OBJ/PLY/GLB/OFF/STL meshes, rendered as --category.")
 @click.option("--category", help="Category of --meshes (name or synset).")
@@ -106,7 +109,8 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
             items = [i for i in items if splits.shard_of(i.key, count) == index]
         settings = settings.replace(source=chosen.source, background=describe_background(chosen.background),
                                     split=chosen.split)
-        gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress)
+        gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress,
+                        synsets=tuple(c.synset for c in chosen.categories))
         done = gen.prepare_out()
         run = options.size_run(run, workers, len([i for i in items if i.key not in done]), found_gpus)
         runner = make_executor(run, Path(out) / contract.LOGS_DIR)

@@ -73,20 +73,27 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None)
     return to_uint8(linear_to_srgb(np.clip(linear, 0.0, 1.0)))
 
 
-def camera_pose(view: dict, width: int, height: int, nocs: dict, meta: dict) -> dict:
-    """CameraPose.json: the original "position"/"rotation" keys plus the full camera."""
+def camera_pose(view: dict, nocs: dict) -> dict:
+    """CameraPose.json: exactly "position" and "rotation", the authors' convention."""
+    return cameras.to_unity(np.asarray(view["world_to_camera"], dtype=np.float64), nocs["centre"],
+                            nocs["diagonal"])
+
+
+def camera_record(view: dict, width: int, height: int, nocs: dict, meta: dict) -> dict:
+    """Camera.json: ``contract.CAMERA_KEYS``, the same in every view (``meta``: the sampled
+    angles and distance, the background spec and the view's warnings, from ``plan``)."""
     w2c = np.asarray(view["world_to_camera"], dtype=np.float64)
-    pose = cameras.to_unity(w2c)
-    pose.update({
+    record = {
         "K": view["K"], "width": width, "height": height,
         "world_to_camera": w2c.tolist(),
         "camera_to_world": cameras.invert_rigid(w2c).tolist(),
-        "convention": "OpenCV camera (x right, y down, z forward); world = model file frame; "
-                      "position/rotation: Unity frames, see README",
         "nocs": {"centre": nocs["centre"], "diagonal": nocs["diagonal"]},
-    })
-    pose.update(meta)  # sampled angles and distance, background spec and any skipped photos
-    return pose
+        "convention": contract.CAMERA_CONVENTION,
+        **meta,
+    }
+    if sorted(record) != sorted(contract.CAMERA_KEYS):
+        raise ValueError(f"Camera.json keys {sorted(record)} differ from the contract's {sorted(contract.CAMERA_KEYS)}")
+    return record
 
 
 def save_png(path: Path, array: np.ndarray) -> None:
@@ -124,7 +131,8 @@ def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
     for layer, array in layers_maps.items():
         channels.update(contract.unstack(layer, array))
     exr.write_channels(paths[contract.LAYERS], channels, half=half)
-    pose = camera_pose(view, width, height, job["nocs"], meta)
-    paths[contract.CAMERA].write_text(json.dumps(pose, indent=1, sort_keys=True))
+    paths[contract.POSE].write_text(json.dumps(camera_pose(view, job["nocs"]), indent=1, sort_keys=True))
+    record = camera_record(view, width, height, job["nocs"], meta)
+    paths[contract.CAMERA].write_text(json.dumps(record, indent=1, sort_keys=True))
     paths = list(paths.values())
     return paths

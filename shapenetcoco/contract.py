@@ -28,7 +28,10 @@ from typing import Mapping
 
 import numpy as np
 
-FORMAT = "shapenetcoco-v1"
+FORMAT = "shapenetcoco-v2"
+# v1 wrote our camera record into CameraPose.json, and position/rotation in another frame;
+# both broke the original authors' code, so v2 moved them (docs/design.md, "Cameras").
+OLD_FORMATS = ("shapenetcoco-v1",)
 SPLITS = ("train", "val", "test")
 
 # ---------------------------------------------------------------- OUT layout
@@ -94,10 +97,25 @@ COLOR_01 = ViewFile("Color_01.png", "8-bit sRGB: peeled colour (albedo at the la
 NOCS_00 = ViewFile("NOXRayTL_00.png", "8-bit NOCS of the first hit, white (255, 255, 255) elsewhere")
 NOCS_01 = ViewFile("NOXRayTL_01.png", "8-bit NOCS of the last hit (X-NOCS), white elsewhere")
 LAYERS = ViewFile("Layers.exr", "float maps: EXR_LAYERS")
-CAMERA = ViewFile("CameraPose.json", "camera: position/rotation (Unity) and the full OpenCV camera")
+POSE = ViewFile("CameraPose.json", 'exactly {"position": {x, y, z}, "rotation": {w, x, y, z}}, the authors\' '
+                "convention (cameras.to_unity)")
+# the original loaders glob *CameraPose*, *Color_00*, *Color_01*, *NOXRayTL_0*: no other name may match
+CAMERA = ViewFile("Camera.json", "our full camera and view record: CAMERA_KEYS, the same in every view")
 
 PNG_FILES = (COLOR_00, COLOR_01, NOCS_00, NOCS_01)
-VIEW_FILES = (*PNG_FILES, LAYERS, CAMERA)
+VIEW_FILES = (*PNG_FILES, LAYERS, POSE, CAMERA)
+
+#: Camera.json: K (3x3, pixels, pixel centres at integers), width and height (pixels),
+#: world_to_camera and camera_to_world (4x4, OpenCV camera: x right, y down, z forward;
+#: world = the model file's frame), nocs {"centre": [3], "diagonal": d} (model units),
+#: the sampled azimuth and elevation (degrees) and distance (model units; and in
+#: diagonals: distance_normalised), background (the spec of the view's background,
+#: {"kind": "white"} for white), warnings (a list of strings, empty when none) and a
+#: one-line convention.
+CAMERA_KEYS = ("K", "width", "height", "world_to_camera", "camera_to_world", "nocs", "azimuth", "elevation",
+               "distance", "distance_normalised", "background", "warnings", "convention")
+CAMERA_CONVENTION = ("OpenCV camera (x right, y down, z forward), K with pixel centres at integers; "
+                     "world = the model file's frame; CameraPose.json: see README 'Cameras'")
 VIEW_SUFFIXES = tuple(f.suffix for f in VIEW_FILES)
 FRAME_RE = re.compile(r"^frame_(\d{8})_(.+)$")
 WHITE = 255  # the background of the 8-bit maps and of Color_01
@@ -186,8 +204,8 @@ def unstack(layer: ExrLayer, array: np.ndarray) -> dict[str, np.ndarray]:
 # ---------------------------------------------------------------- manifest records
 #
 # A manifest line (ManifestRecord) is a JSON object with: "split", "category", "synset",
-# "model_id", "views" (int), "source" (the input file, or {"procedural": [category, index,
-# seed]}), "nocs" {"centre": [3], "diagonal": d}, "faces" (int), "files" {path relative to
+# "model_id", "views" (int), "source" (the input file of --meshes; {"kind": "shapenet", "path",
+# "root", "version"}; or {"procedural": [category, index, seed]}), "nocs" {"centre": [3], "diagonal": d}, "faces" (int), "files" {path relative to
 # OUT: {"sha256", "bytes"}}, and "warnings" (list) when there were any.
 
 MANIFEST_FIELDS = ("split", "category", "synset", "model_id", "views", "source", "nocs", "faces", "files")

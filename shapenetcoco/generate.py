@@ -119,6 +119,11 @@ def check_or_write_dataset(out: Path, settings: RenderSettings) -> None:
             old = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise DatasetMismatch(f"{path} is unreadable ({exc}); use a new OUT folder") from exc
+        if not isinstance(old, dict) or old.get("format") != contract.FORMAT:
+            found = old.get("format") if isinstance(old, dict) else None
+            raise DatasetMismatch(f"{out} holds a dataset of format {found!r}; this version writes "
+                                  f"{contract.FORMAT!r} and cannot resume it: use a new OUT folder "
+                                  "(or the version that made it)")
         if old.get("config") != record["config"]:
             changed = sorted(k for k in set(old.get("config", {})) | set(record["config"])
                              if old.get("config", {}).get(k) != record["config"].get(k))
@@ -133,8 +138,11 @@ class Generator:
     comes back, and writes the manifest, splits and dataset.json."""
 
     def __init__(self, out: Path, settings: RenderSettings, items: list[MeshItem], split_of: dict[str, str],
-                 background=None, progress: bool = True):
+                 background=None, progress: bool = True, synsets: tuple[str, ...] = ()):
         self.out = Path(out)
+        # every requested category gets a folder in every split, even an empty one (the original
+        # multi-view loader with category='all' expects them)
+        self.synsets = tuple(sorted(set(synsets) | {i.synset for i in items}))
         self.settings = settings
         self.items = items
         self.split_of = split_of
@@ -187,20 +195,34 @@ class Generator:
         if lines.encode() != manifest.read_bytes():
             mf.write_atomic(manifest, lines)
         shutil.rmtree(out / contract.PARTIAL_DIR, ignore_errors=True)
-        # folders moved into place by a run killed before their manifest line
-        listed = {(r["split"], k) for k, r in records.items()}
+        self.sweep_unlisted(records)
         for split in contract.SPLITS:
-            for folder in (out / split).glob("*/*"):
-                if (split, contract.instance_key(folder.parent.name, folder.name)) not in listed:
-                    shutil.rmtree(folder)
-        for folder in (out / contract.SOURCES_DIR).glob("*/*"):
-            if contract.instance_key(folder.parent.name, folder.name) not in records:
-                shutil.rmtree(folder)
-        for path in (out / contract.JOBS_DIR).glob("*/*.json"):
-            if contract.instance_key(path.parent.name, path.stem) not in records:
-                path.unlink()
+            for synset in self.synsets:
+                (out / split / synset).mkdir(parents=True, exist_ok=True)
         self.done = set(records)
         return self.done
+
+    def sweep_unlisted(self, records: dict[str, dict]) -> None:
+        """Remove what a killed run installed before its manifest line: an unlisted instance
+        folder whose job file exists and which holds nothing but view files, its job file and
+        its sources. Anything else (a user's files, the original loaders' ``*.cache``) stays."""
+        out = self.out
+        listed = {(r["split"], k) for k, r in records.items()}
+        for split in contract.SPLITS:
+            for folder in sorted((out / split).glob("*/*")):
+                key = contract.instance_key(folder.parent.name, folder.name)
+                if (split, key) in listed or folder.is_symlink() or not folder.is_dir():
+                    continue
+                if (out / contract.job_rel(key)).is_file() and only_view_files(folder):
+                    shutil.rmtree(folder)
+        for folder in sorted((out / contract.SOURCES_DIR).glob("*/*")):
+            key = contract.instance_key(folder.parent.name, folder.name)
+            if key not in records and folder.is_dir() and not folder.is_symlink() and \
+                    (out / contract.job_rel(key)).is_file():
+                shutil.rmtree(folder)
+        for path in sorted((out / contract.JOBS_DIR).glob("*/*.json")):
+            if contract.instance_key(path.parent.name, path.stem) not in records and path.is_file():
+                path.unlink()
 
     # ------------------------------------------------------------------ one instance
 
@@ -228,7 +250,10 @@ class Generator:
             job_dest.parent.mkdir(parents=True, exist_ok=True)
             os.replace(partial / "job.stored.json", job_dest)
             final.parent.mkdir(parents=True, exist_ok=True)
-            if final.exists():
+            if final.exists() or final.is_symlink():
+                if final.is_symlink() or not final.is_dir() or not only_view_files(final):
+                    raise ValueError(f"{final} exists and holds files shapenetcoco did not write; "
+                                     "move it away and run the same command again")
                 shutil.rmtree(final)
             os.replace(partial / "instance", final)
             mf.sync_dir(final.parent)
@@ -343,6 +368,15 @@ class Generator:
         """Sort the manifest by key (the same bytes whatever the order instances finished in,
         and for merged shards), then write the splits and dataset.json's counts."""
         write_index(self.out, mf.read_lines(self.out / contract.MANIFEST), dataset_record(self.settings))
+
+
+def only_view_files(folder: Path) -> bool:
+    """Whether ``folder`` holds only regular files named as view files (what a build writes)."""
+    for entry in folder.iterdir():
+        parsed = contract.parse_frame(entry.name)
+        if entry.is_symlink() or not entry.is_file() or parsed is None or parsed[1] not in contract.VIEW_SUFFIXES:
+            return False
+    return True
 
 
 def write_index(out: Path, records: list[dict], dataset: dict) -> None:

@@ -58,6 +58,12 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
                 raise MergeError(f"{src} is missing or its size differs from {shard}'s manifest")
             dst.parent.mkdir(parents=True, exist_ok=True)
             transfer(str(src), str(dst))
+    for shard in shards:  # every category folder of every split, empty ones included
+        for split in contract.SPLITS:
+            if (shard / split).is_dir():
+                for folder in (shard / split).iterdir():
+                    if folder.is_dir() and not folder.is_symlink():
+                        (out / split / folder.name).mkdir(parents=True, exist_ok=True)
     ordered = [r for _, (_, r) in sorted(records.items())]
     from .generate import write_index
 

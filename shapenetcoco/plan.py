@@ -35,7 +35,8 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
     """The job of one instance, per-view metadata, and per-view background images.
 
     Returns (job, views_meta, backgrounds) where views_meta[i] holds the
-    sampled azimuth/elevation/distance and the background spec (JSON-able),
+    sampled azimuth/elevation/distance, the background spec ({"kind": "white"} for
+    white) and the view's warnings (a list, empty when none), all JSON-able,
     and backgrounds[i] is the (H, W, 3) float32 linear background or None.
     """
     seed = int(settings.seed)
@@ -53,12 +54,11 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
         views.append({"index": index, "K": intr.K.tolist(),
                       "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights})
         view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
-        image = None
+        image, view_meta["background"], view_meta["warnings"] = None, {"kind": "white"}, []
         if background is not None:
             spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height)
             view_meta["background"] = spec
-            if warnings:
-                view_meta["background_warnings"] = warnings
+            view_meta["warnings"] = list(warnings)
         meta.append(view_meta)
         images.append(image)
     render_seed = int.from_bytes(hashlib.sha256(f"{seed}/{item.key}/render".encode()).digest()[:4], "big")

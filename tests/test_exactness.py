@@ -16,7 +16,7 @@ from shapenetcoco.io.exr import read_channels
 
 
 def load_view(folder: Path, index: int):
-    pose = json.loads((folder / f"frame_{index:08d}_CameraPose.json").read_text())
+    pose = json.loads((folder / f"frame_{index:08d}_Camera.json").read_text())
     ch = read_channels(folder / f"frame_{index:08d}_Layers.exr")
     return pose, ch
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -23,7 +24,7 @@ from shapenetcoco.colour import linear_to_srgb
 from shapenetcoco.sources.backgrounds import open_source
 
 CONTRACT = ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",
-            "CameraPose.json")
+            "CameraPose.json", "Camera.json")
 
 
 def checksums(out: Path) -> dict:
@@ -60,7 +61,7 @@ def test_color_and_background(procedural_dataset):
     meta = json.loads((procedural_dataset / "dataset.json").read_text())
     source = open_source(meta["config"]["background"])
     for index in range(record["views"]):
-        pose = json.loads((folder / f"frame_{index:08d}_CameraPose.json").read_text())
+        pose = json.loads((folder / f"frame_{index:08d}_Camera.json").read_text())
         color = np.asarray(Image.open(folder / f"frame_{index:08d}_Color_00.png")).astype(int)
         mask = read_channels(folder / f"frame_{index:08d}_Layers.exr")["mask_00.Y"] > 0.5
         background = source.load(pose["background"], pose["width"], pose["height"])
@@ -80,8 +81,11 @@ def test_unity_pose_round_trip(procedural_dataset):
     record = instances(procedural_dataset)[0]
     folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
     pose = json.loads((folder / "frame_00000000_CameraPose.json").read_text())
-    np.testing.assert_allclose(from_unity(pose), pose["world_to_camera"], atol=1e-9)
-    np.testing.assert_allclose(np.linalg.inv(pose["world_to_camera"]), pose["camera_to_world"], atol=1e-9)
+    camera = json.loads((folder / "frame_00000000_Camera.json").read_text())
+    assert sorted(pose) == ["position", "rotation"]
+    np.testing.assert_allclose(from_unity(pose, camera["nocs"]["centre"], camera["nocs"]["diagonal"]),
+                               camera["world_to_camera"], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.inv(camera["world_to_camera"]), camera["camera_to_world"], atol=1e-9)
 
 
 def test_same_seed_same_dataset(procedural_dataset, tmp_path):
@@ -193,6 +197,78 @@ def test_shapenet_layouts(tmp_path, real_meshes):
     assert json.loads((out / "dataset.json").read_text())["config"]["source"]["version"] == "mixed"
 
 
+def test_shapenet_roots_per_category(tmp_path, real_meshes):
+    """--shapenet CATEGORIES=DIR twice: chairs from a v1 tree, cars from a v2 tree; each instance
+    records its root and version, dataset.json both roots."""
+    v1, v2 = tmp_path / "ShapeNetCore.v1", tmp_path / "ShapeNetCore.v2"
+    chair = v1 / "03001627" / "chair111" / "model.obj"
+    car = v2 / "02958343" / "car222" / "models" / "model_normalized.obj"
+    for path in (chair, car):
+        path.parent.mkdir(parents=True)
+        path.write_text((real_meshes / "planes.obj").read_text())
+    (v2 / "03001627" / "not_this_chair" / "models").mkdir(parents=True)  # chairs come from v1 only
+    (v2 / "03001627" / "not_this_chair" / "models" / "model_normalized.obj").write_text(chair.read_text())
+    out = tmp_path / "out"
+    run_cli("generate", out, "--shapenet", f"cars={v2}", "--shapenet", f"chair={v1}", "--categories", "chairs,cars",
+            "--views", "1", *SMALL, check=0)
+    sources = {r["model_id"]: r["source"] for r in instances(out)}
+    assert sources == {
+        "chair111": {"kind": "shapenet", "path": str(chair.resolve()), "root": str(v1.resolve()), "version": "v1"},
+        "car222": {"kind": "shapenet", "path": str(car.resolve()), "root": str(v2.resolve()), "version": "v2"}}
+    assert json.loads((out / "dataset.json").read_text())["config"]["source"] == {"kind": "shapenet", "roots": [
+        {"categories": ["chairs"], "root": str(v1.resolve()), "version": "v1"},
+        {"categories": ["cars"], "root": str(v2.resolve()), "version": "v2"}]}
+    run_cli("verify", out, "--json", tmp_path / "report.json", check=0)  # verify reads the mesh from "path"
+    report = json.loads((tmp_path / "report.json").read_text())["instances"]
+    assert all(report[key]["chamfer_x100"] is not None for key in ("03001627/chair111", "02958343/car222"))
+
+
+@pytest.mark.parametrize("values, categories, needles", [
+    (["chairs,dragons=V1"], "chairs", ["unknown category 'dragons'"]),
+    (["dragons=V1"], "chairs", ["is not a folder", "'dragons' is not a category"]),
+    (["cars=V2", "car=V1"], "cars", ["cars is mapped twice"]),
+    (["V1", "V2"], "cars,chairs", ["at most one plain DIR"]),
+    (["cars=V2"], "cars,chairs", ["no root for chairs"]),
+    (["airplanes=V2", "V1"], "chairs", ["airplanes is mapped but not in --categories"]),
+    (["cars=V2", "chairs=V1", "V1"], "cars,chairs", ["serves no category"]),
+    (["cars="], "cars", ["names no folder"]),
+    (["cars=MISSING"], "cars", ["is not a folder (the root of cars)"]),
+])
+def test_shapenet_roots_bad_values(tmp_path, values, categories, needles):
+    """Each --shapenet mistake is an ArgError naming --shapenet and the culprit (no Blender)."""
+    from shapenetcoco.options import ArgError
+    from shapenetcoco.sources.select import find_items
+
+    trees = {"V1": tmp_path / "v1" / "03001627" / "c1" / "model.obj",
+             "V2": tmp_path / "v2" / "02958343" / "k1" / "models" / "model_normalized.obj"}
+    for path in trees.values():
+        path.parent.mkdir(parents=True)
+        path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    names = {"V1": str(tmp_path / "v1"), "V2": str(tmp_path / "v2"), "MISSING": str(tmp_path / "missing")}
+    values = [re.sub("V1|V2|MISSING", lambda m: names[m.group()], v) for v in values]
+    with pytest.raises(ArgError) as caught:
+        find_items(values, None, None, categories, None, 0)
+    message = str(caught.value)
+    assert message.startswith("--shapenet: ") and "\n" not in message
+    assert all(n in message for n in needles), message
+
+
+def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
+    """'X=DIR' where X is no category is one path; one root keeps dataset.json's old source form."""
+    from shapenetcoco.sources.select import find_items
+
+    root = tmp_path / "odd=name"
+    (root / "02958343" / "k1" / "models").mkdir(parents=True)
+    (root / "02958343" / "k1" / "models" / "model_normalized.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    items, _, source = find_items((str(root),), None, None, "cars", None, 0)
+    assert [(i.key, i.root, i.version) for i in items] == [("02958343/k1", root.resolve(), "v2")]
+    assert source == {"kind": "shapenet", "root": str(root.resolve()), "version": "v2"}
+    result = run_cli("generate", tmp_path / "out", "--shapenet", f"cars={root}", "--shapenet", f"car={root}",
+                     "--categories", "cars", "--no-progress")
+    assert result.returncode == 2 and result.stderr.strip().splitlines() == [
+        f"shapenetcoco generate: error: --shapenet: cars is mapped twice ('cars={root}' and 'car={root}')"]
+
+
 def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
     from shapenetcoco import catalog, meshprep, plan
@@ -249,9 +325,9 @@ def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     assert result.returncode == 0, result.stderr
     records = instances(out)
     assert {r["model_id"] for r in records} == {f"planes_{e}" for e in ("ply", "off", "stl", "glb")}
-    poses = [json.loads(p.read_text()) for p in out.rglob("*_CameraPose.json")]
+    poses = [json.loads(p.read_text()) for p in out.rglob("*_Camera.json")]
     assert all(p["background"]["path"] == "ok.png" for p in poses)
-    warned = [w for p in poses for w in p.get("background_warnings", [])]
+    warned = [w for p in poses for w in p["warnings"]]
     # 12 draws from two photos: the broken one is drawn (and skipped) with certainty for this seed
     assert warned and "broken.jpg" in warned[0] and "broken.jpg" in result.stderr
 

@@ -474,7 +474,7 @@ def test_missing_or_corrupt_file(damage, plain, tmp_path):
     folder = broken_copy(instance(plain), tmp_path)
     victim = {
         "missing_exr": "frame_00000003_Layers.exr", "truncated_png": "frame_00000002_NOXRayTL_01.png",
-        "garbage_exr": "frame_00000001_Layers.exr", "bad_json": "frame_00000004_CameraPose.json",
+        "garbage_exr": "frame_00000001_Layers.exr", "bad_json": "frame_00000004_Camera.json",
         "missing_channel": "frame_00000000_Layers.exr",
     }[damage]
     path = folder / victim

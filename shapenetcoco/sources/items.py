@@ -22,7 +22,9 @@ class MeshItem:
     """One instance: its category, its id, and where its mesh comes from.
 
     ``path`` is the mesh file for ShapeNet and mesh folders; for the procedural
-    source it is None and ``procedural`` holds (category, index, seed).
+    source it is None and ``procedural`` holds (category, index, seed). ShapeNet items
+    also carry the ``--shapenet`` root they come from and the layout of their model
+    folder (``version``: "v1" or "v2"); both are None for other sources.
     """
 
     category: str
@@ -31,6 +33,8 @@ class MeshItem:
     path: Path | None = None
     procedural: tuple[str, int, int] | None = field(default=None)
     asset_root: Path | None = None  # textures must lie inside this folder (None: the mesh's folder)
+    root: Path | None = None  # ShapeNet: the --shapenet root of the model
+    version: str | None = None  # ShapeNet: "v1" or "v2", the layout of the model's folder
 
     @property
     def key(self) -> str:

@@ -33,10 +33,100 @@ class Selection:
     warnings: list[str]
 
 
+def parse_shapenet(values, cats: list[catalog.Category]) -> list[tuple[list[catalog.Category], Path]]:
+    """``--shapenet`` values (each ``DIR`` or ``CATEGORIES=DIR``) -> [(categories, root)], in the
+    order of ``cats``' first category of each root; every category of ``cats`` has exactly one root.
+
+    ``X=DIR`` is a mapping only when a name of X is a category (so a path holding '=' stays a
+    path); a plain DIR serves the categories no mapping names; at most one plain DIR.
+    """
+    plain: list[str] = []
+    root_of: dict[str, tuple[str, str]] = {}  # synset -> (root, the value that mapped it)
+    for value in map(str, values):
+        names, sep, folder = value.partition("=")
+        names = [n.strip() for n in names.split(",") if n.strip()] if sep else []
+        found, unknown = [], []
+        for name in names:
+            try:
+                found.append(catalog.resolve_category(name))
+            except ValueError:
+                unknown.append(name)
+        if not found:
+            plain.append(value)
+            continue
+        if unknown:
+            raise ArgError("--shapenet", f"unknown category {unknown[0]!r} in {value!r} (known: "
+                           f"{', '.join(sorted(catalog.categories()))}, or a synset id)")
+        if not folder:
+            raise ArgError("--shapenet", f"{value!r} names no folder after '='")
+        for cat in {c.synset: c for c in found}.values():  # "cars,car=DIR" maps cars once
+            if cat.synset in root_of:
+                raise ArgError("--shapenet", f"{cat.name} is mapped twice ({root_of[cat.synset][1]!r} "
+                               f"and {value!r})")
+            root_of[cat.synset] = (folder, value)
+    if len(plain) > 1:
+        raise ArgError("--shapenet", f"at most one plain DIR (got {plain[0]!r} and {plain[1]!r}); "
+                       "map the others with CATEGORIES=DIR")
+    requested = {c.synset for c in cats}
+    outside = [catalog.resolve_category(s).name for s in root_of if s not in requested]
+    if outside:
+        raise ArgError("--shapenet", f"{outside[0]} is mapped but not in --categories "
+                       f"({', '.join(c.name for c in cats)})")
+    roots: dict[Path, tuple[str, list[catalog.Category]]] = {}  # one entry per folder, however spelled
+    unmapped = [c for c in cats if c.synset not in root_of]
+    for cat in cats:
+        if cat.synset in root_of:
+            folder = root_of[cat.synset][0]
+        elif plain:
+            folder = plain[0]
+        else:
+            raise ArgError("--shapenet", f"no root for {cat.name}: add it to a CATEGORIES=DIR mapping "
+                           "or give a plain DIR")
+        roots.setdefault(Path(folder).resolve(), (folder, []))[1].append(cat)
+    if plain and not unmapped:
+        raise ArgError("--shapenet", f"{plain[0]} serves no category: every one of --categories is mapped")
+    for folder, group in roots.values():
+        if not Path(folder).is_dir():
+            name = folder.partition("=")[0]
+            if folder != (plain[0] if plain else None):
+                hint = f" (the root of {', '.join(c.name for c in group)})"
+            elif "=" in folder and not any(c in name for c in "/\\:"):
+                hint = f" (nor CATEGORIES=DIR: {name!r} is not a category)"
+            else:
+                hint = ""
+            raise ArgError("--shapenet", f"{folder} is not a folder{hint}")
+    return [(group, Path(folder)) for folder, group in roots.values()]
+
+
+def shapenet_source(roots: list[tuple[list[catalog.Category], Path]], cats: list[catalog.Category],
+                    limit) -> tuple[list, dict]:
+    """(items, source description) of parsed ``--shapenet`` roots, each root's version detected;
+    items in the order of ``cats``, ids sorted within a category."""
+    described, root_of = [], {}
+    for group, root in roots:
+        try:
+            version = shapenet.detect_version(root, [c.synset for c in group])
+        except ValueError as exc:
+            looked = ", ".join(f"{c.name} ({c.synset})" for c in group)
+            raise ArgError("--shapenet", f"{exc}; looked for {looked}") from None
+        described.append({"categories": [c.name for c in group], "root": str(root.resolve()), "version": version})
+        root_of.update({c.synset: root for c in group})
+    items = [item for cat in cats for item in shapenet.list_models(root_of[cat.synset], cat, limit)]
+    if len(described) == 1:  # one root: the form datasets made before several roots resume with
+        return items, {"kind": "shapenet", "root": described[0]["root"], "version": described[0]["version"]}
+    return items, {"kind": "shapenet", "roots": described}
+
+
 def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tuple[list, list, dict]:
-    """(items, categories, source description) of ``--shapenet``, ``--meshes`` or the embedded default."""
+    """(items, categories, source description) of ``--shapenet``, ``--meshes`` or the embedded default.
+
+    ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`).
+    """
     if limit is not None and limit < 1:
         raise ArgError("--limit", f"must be >= 1, got {limit}")
+    if isinstance(shapenet_dir, (str, Path)):
+        shapenet_dir = [shapenet_dir]
+    shapenet_dir = list(shapenet_dir) if shapenet_dir else None
     if shapenet_dir is not None and mesh_dir is not None:
         raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
     items: list[MeshItem] = []
@@ -61,15 +151,8 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tup
     if not cats:
         raise ArgError("--categories", "no category given")
     if shapenet_dir is not None:
-        if not Path(shapenet_dir).is_dir():
-            raise ArgError("--shapenet", f"{shapenet_dir} is not a folder")
-        try:
-            version = shapenet.detect_version(Path(shapenet_dir), [c.synset for c in cats])
-        except ValueError as exc:
-            raise ArgError("--shapenet", str(exc)) from None
-        for cat in cats:
-            items += shapenet.list_models(Path(shapenet_dir), cat, limit)
-        return items, cats, {"kind": "shapenet", "root": str(Path(shapenet_dir).resolve()), "version": version}
+        items, source = shapenet_source(parse_shapenet(shapenet_dir, cats), cats, limit)
+        return items, cats, source
     known = catalog.procedural_names()
     for cat in cats:
         if cat.name not in known:

@@ -63,7 +63,7 @@ def list_models(root: Path, category: Category, limit: int | None = None) -> lis
             warnings.warn(f"skipping model folder {entry.path!r}: not a plain model id")
             continue
         items.append(MeshItem(category.name, category.synset, entry.name, path=found[1],
-                              asset_root=Path(entry.path)))
+                              asset_root=Path(entry.path), root=Path(root).resolve(), version=found[0]))
         if limit is not None and len(items) >= limit:
             break
     return items

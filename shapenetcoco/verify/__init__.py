@@ -15,7 +15,13 @@ Checks (docs/accuracy.md gives each tolerance and the measurement behind it):
   that pixel at the recorded depth; points of one view that another view sees
   unoccluded agree with its depth; the DLT of the NOCS correspondences
   recovers the camera; the union of all views' points matches the mesh
-  surface (Chamfer x100).
+  surface (Chamfer x100; the mesh from the dataset's sources/, ``--meshes`` or the
+  recorded path).
+
+Besides problems (``FAIL``), verify reports notes (``NOTE``: files it did not write
+and leaves alone, such as the original X-NOCS loaders' ``*.cache``) and names every
+check that did not run and why (``not checked: ...``: ``--quick``, a mesh or photo
+source not at hand). Neither fails the run unless ``--strict``.
 
 Exit code 0: everything holds; 1: something failed; 2: bad usage.
 """
@@ -33,10 +39,10 @@ import numpy as np
 
 from .. import contract
 from .instance import check_instance
-from .report import InstanceResult, Problem, Report, Tolerances
+from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
 from .structure import check_structure, generation_in_progress, read_dataset
 
-__all__ = ["verify", "command", "Report", "Problem", "InstanceResult", "Tolerances"]
+__all__ = ["verify", "command", "Report", "Problem", "Note", "Skip", "InstanceResult", "Tolerances"]
 
 
 def _check_one(args):
@@ -44,10 +50,11 @@ def _check_one(args):
 
 
 def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = True,
-           tol: Tolerances = Tolerances(), mesh_root: str | None = None) -> Report:
+           tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False) -> Report:
+    """Check dataset ``out``; ``strict``: notes and skipped checks fail the report too."""
     from tqdm import tqdm
 
-    report = Report()
+    report = Report(strict=strict)
     report.in_progress = generation_in_progress(out)
     meta, records = read_dataset(out, report)
     check_structure(out, meta, records, report)
@@ -55,6 +62,8 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
     if partial.exists() and any(partial.iterdir()):
         report.add(contract.PARTIAL_DIR, "structure", "unfinished instances are being written or were left by a "
                    "killed run (re-run generate to finish)")
+    if quick and records:
+        report.skip("geometry", "--quick")
     tasks = [(out, r, meta or {}, quick, tol, mesh_root) for r in records]
     bar = tqdm(total=len(tasks), unit="inst", desc="verify", disable=not progress, file=sys.stderr)
     if workers > 1 and len(tasks) > 1:
@@ -76,38 +85,59 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write a machine-readable report.")
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes checking instances.")
 @click.option("--meshes", "mesh_root", type=click.Path(path_type=Path),
-              help="Folder of the source meshes when they moved (matched by file name).")
+              help="Folder of the source meshes when they moved: DIR/<synset>/<model_id>/model.obj "
+                   "(ShapeNet), DIR/<model_id>/model.obj, DIR/<model_id>.<ext>, ... (README \"Verify\").")
 @click.option("--chamfer-max", type=float, default=Tolerances.chamfer_x100, show_default=True,
               help="Largest Chamfer x100 between the views' union and the mesh.")
+@click.option("--strict", is_flag=True, help="Notes and checks that could not run fail too.")
 @click.option("--no-progress", is_flag=True)
-def command(out, quick, json_path, workers, mesh_root, chamfer_max, no_progress):
+def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_progress):
     """Check that dataset OUT is intact and geometrically right (exit 0 ok, 1 failed, 2 usage)."""
-    if not (out / contract.DATASET_JSON).exists() and not (out / contract.MANIFEST).exists():
-        click.echo(f"shapenetcoco verify: error: OUT: {out} is not a dataset (no dataset.json or "
-                   "manifest.jsonl)", err=True)
-        sys.exit(2)
+    if not out.exists():
+        usage_error(f"OUT: {out} does not exist")
+    if not out.is_dir() or (not (out / contract.DATASET_JSON).exists()
+                            and not (out / contract.MANIFEST).exists()):
+        usage_error(f"OUT: {out} is not a dataset (no dataset.json or manifest.jsonl)")
     if workers < 1:
-        click.echo("shapenetcoco verify: error: --workers: must be >= 1", err=True)
-        sys.exit(2)
+        usage_error("--workers: must be >= 1")
     if not (chamfer_max > 0 and math.isfinite(chamfer_max)):
-        click.echo("shapenetcoco verify: error: --chamfer-max: must be a positive number", err=True)
-        sys.exit(2)
+        usage_error("--chamfer-max: must be a positive number")
+    if mesh_root is not None and not mesh_root.is_dir():
+        usage_error(f"--meshes: {mesh_root} is not a folder")
     tol = Tolerances(chamfer_x100=chamfer_max)
     report = verify(out, quick=quick, workers=workers, progress=not no_progress, tol=tol,
-                    mesh_root=str(mesh_root) if mesh_root else None)
+                    mesh_root=str(mesh_root) if mesh_root else None, strict=strict)
     if json_path:
         json_path.write_text(json.dumps(report.to_json(), indent=1, default=float))
     if report.in_progress:
         click.echo(f"generation in progress ({report.in_progress}): the dataset is not finished", err=True)
-    problems = report.all_problems()
-    for p in problems[:50]:
-        click.echo(f"FAIL {p.check}: {p.path}: {p.message}")
-    if len(problems) > 50:
-        click.echo(f"... and {len(problems) - 50} more (see --json)")
+    lines = [f"FAIL {p.check}: {p.path}: {p.message}" for p in report.all_problems()]
+    tag = "FAIL" if strict else "NOTE"  # --strict: notes fail
+    lines += [f"{tag} {n.check}: {n.path}: {n.message}" for n in report.all_notes()]
+    if strict:
+        lines += [f"FAIL not checked: {text}" for text in report.not_checked_text()]
+    for line in lines[:50]:
+        click.echo(line)
+    if len(lines) > 50:
+        click.echo(f"... and {len(lines) - 50} more (see --json)")
     chamfers = [r.stats.get("chamfer_x100") for r in report.instances if r.stats.get("chamfer_x100") is not None]
     n_bad = sum(1 for r in report.instances if r.problems)
+    n_notes = len(report.all_notes())
     summary = f"{len(report.instances)} instances, {n_bad} with problems, {len(report.problems)} dataset problems"
+    if n_notes:
+        summary += f", {n_notes} note{'s' if n_notes != 1 else ''}"
     if chamfers:
         summary += f"; Chamfer x100 median {np.median(chamfers):.3g}, max {max(chamfers):.3g}"
-    click.echo(("OK: " if report.ok and not report.in_progress else "FAILED: ") + summary)
-    sys.exit(0 if report.ok and not report.in_progress else 1)
+    skipped = report.not_checked_text()
+    if skipped:
+        summary += "; not checked: " + "; ".join(skipped)
+    if strict and (n_notes or skipped):
+        summary += " (--strict: notes and checks not run fail)"
+    ok = report.ok and not report.in_progress
+    click.echo(("OK: " if ok else "FAILED: ") + summary)
+    sys.exit(0 if ok else 1)
+
+
+def usage_error(message: str) -> None:
+    click.echo(f"shapenetcoco verify: error: {message}", err=True)
+    sys.exit(2)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import cameras, contract, dlt, geometry
-from .report import Tolerances
+from .report import Tolerances, record_skip
 
 
 def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict) -> None:
@@ -104,23 +104,95 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
     return float(front.mean())
 
 
+CHAMFER = "Chamfer to the mesh"  # the skip's name in the summary line
+
+
+def find_mesh(out: Path, record: dict, mesh_root: str | Path | None) -> tuple[Path | None, str]:
+    """The mesh an instance was rendered from, or None and why it was not found.
+
+    Meshes the dataset carries (procedural) lie in ``OUT/sources/<key>/``. An input mesh is
+    looked up below ``mesh_root`` (``--meshes``, see :func:`mesh_candidates`), then at the
+    recorded path; without ``mesh_root``, at the recorded path only.
+    """
+    source = record.get("source")
+    if isinstance(source, dict) and "path" in source:  # ShapeNet: {"kind", "path", "root", "version"}
+        source = source["path"]
+    if isinstance(source, dict):
+        path = out / contract.source_rel(contract.record_key(record)) / "model.obj"
+        return (path, "") if path.is_file() else (None, "the mesh the dataset carries is missing")
+    if not isinstance(source, str) or not source:
+        return None, "no source mesh recorded"
+    recorded = Path(source)
+    if mesh_root is not None:
+        found = next(mesh_candidates(Path(mesh_root), record, recorded), None)
+        if found is not None:
+            return found, ""
+    if recorded.is_file():
+        return recorded, ""
+    return None, f"mesh not found in {mesh_root}" if mesh_root is not None else "mesh not found: pass --meshes DIR"
+
+
+def mesh_candidates(mesh_root: Path, record: dict, recorded: Path):
+    """Mesh files below ``mesh_root`` for an instance, laid out the way generate reads them, in order:
+    ``<synset>/<model_id>/model.obj``, ``<synset>/<model_id>/models/model_normalized.obj``
+    (ShapeNet v1/v2), ``<model_id>/model.obj``, the mesh file in ``<model_id>/`` (the one with
+    the recorded file name, else the only one), ``<model_id>.<ext>``, then the recorded path's
+    trailing parts below ``mesh_root`` (longest first; the file name alone last). Only files
+    that resolve inside ``mesh_root`` are given (no ``..``, no symlink out of it)."""
+    from ..sources.meshfolder import MESH_SUFFIXES
+
+    root = mesh_root.resolve()
+
+    def inside(*parts: str) -> Path | None:
+        try:
+            path = root.joinpath(*parts).resolve()
+            return path if path.is_relative_to(root) and path.is_file() else None
+        except (OSError, RuntimeError, ValueError):
+            return None
+
+    synset, model_id = str(record.get("synset") or ""), str(record.get("model_id") or "")
+    tries: list = []
+    if synset and model_id:
+        tries += [(synset, model_id, "model.obj"), (synset, model_id, "models", "model_normalized.obj")]
+    if model_id:
+        tries += [(model_id, "model.obj"), (model_id, recorded.name)]
+    for parts in tries:
+        if (found := inside(*parts)) is not None:
+            yield found
+    if model_id:
+        try:
+            d = (root / model_id).resolve()
+            names = sorted(p.name for p in d.iterdir()) if d.is_relative_to(root) and d.is_dir() else []
+        except OSError:
+            names = []
+        meshes = [p for p in (inside(model_id, n) for n in names if Path(n).suffix.lower() in MESH_SUFFIXES)
+                  if p is not None]
+        if len(meshes) == 1:
+            yield meshes[0]
+        for suffix in sorted(MESH_SUFFIXES, key=lambda x: (x != recorded.suffix.lower(), x)):
+            if (found := inside(model_id + suffix)) is not None:
+                yield found
+    tail = [p for p in recorded.parts if p != recorded.anchor]
+    for n in range(len(tail), 0, -1):
+        if (found := inside(*tail[-n:])) is not None:
+            yield found
+
+
 def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats, mesh_root) -> None:
-    """Chamfer x100 between the union of both layers over the views and the mesh surface."""
+    """Chamfer x100 between the union of both layers over the views and the mesh surface.
+
+    Where the mesh is not found, ``chamfer_x100`` is None and the skip is recorded
+    (``stats["skipped"]``) with where it was looked for."""
     import trimesh
 
     from ..chamfer import chamfer, prune
 
-    mesh_path = None
-    source = record.get("source")
-    if isinstance(source, dict):
-        mesh_path = out / contract.source_rel(contract.record_key(record)) / "model.obj"
-    elif isinstance(source, str):
-        mesh_path = Path(source)
-        if mesh_root is not None and not mesh_path.exists():
-            mesh_path = Path(mesh_root) / mesh_path.name
-    if mesh_path is None or not mesh_path.exists():
+    mesh_path, reason = find_mesh(Path(out), record, mesh_root)
+    if mesh_path is None:
         stats["chamfer_x100"] = None
+        record_skip(stats, CHAMFER, reason)
         return
+    stats["mesh"] = str(mesh_path)
     try:
         mesh = trimesh.load(str(mesh_path), force="mesh", process=False, skip_materials=True)
         surface, _ = trimesh.sample.sample_surface(mesh, 8000, seed=0)

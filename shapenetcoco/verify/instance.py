@@ -57,7 +57,7 @@ def check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Tolera
     intr = meta.get("intrinsics", {}) if meta else {}
     views = []
     for index in range(record["views"]):
-        view = check_view(out, folder, rel, index, record, intr, tol, problem)
+        view = check_view(out, folder, rel, index, record, intr, tol, problem, result.skip)
         if view is not None:
             views.append(view)
     if quick or not views:
@@ -67,7 +67,8 @@ def check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Tolera
     return result
 
 
-def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) -> dict | None:
+def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
+               skip=lambda check, reason: None) -> dict | None:
     """Content and camera checks of one view; returns its maps for the geometry checks."""
     paths = {f: contract.frame_path(folder, index, f) for f in contract.VIEW_FILES}
     if not all(p.exists() for p in paths.values()):
@@ -88,13 +89,18 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
         except Exception as exc:
             problem(rel / paths[name].name, "content", f"does not decode ({type(exc).__name__}: {exc})")
     try:
-        pose = json.loads(paths[contract.CAMERA].read_text())
-        K = np.array(pose["K"], dtype=np.float64)
-        w2c = np.array(pose["world_to_camera"], dtype=np.float64)
-        c2w = np.array(pose["camera_to_world"], dtype=np.float64)
-        centre, diag = np.array(pose["nocs"]["centre"], dtype=np.float64), float(pose["nocs"]["diagonal"])
+        camera = json.loads(paths[contract.CAMERA].read_text())
+        K = np.array(camera["K"], dtype=np.float64)
+        w2c = np.array(camera["world_to_camera"], dtype=np.float64)
+        c2w = np.array(camera["camera_to_world"], dtype=np.float64)
+        centre, diag = np.array(camera["nocs"]["centre"], dtype=np.float64), float(camera["nocs"]["diagonal"])
     except Exception as exc:
         problem(rel / paths[contract.CAMERA].name, "camera", f"unreadable camera ({type(exc).__name__}: {exc})")
+        return None
+    try:
+        pose = json.loads(paths[contract.POSE].read_text())
+    except Exception as exc:
+        problem(rel / paths[contract.POSE].name, "camera", f"unreadable camera pose ({type(exc).__name__}: {exc})")
         return None
     exr_name = rel / paths[contract.LAYERS].name
     H, W = contract.channel(ch, contract.EXR_MASK_00).shape
@@ -122,7 +128,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
         content_ok = False  # the maps themselves are inconsistent: no geometry on them
         problem(path, check, message)
 
-    def note(message, path, check="content"):
+    def fail(message, path, check="content"):  # a problem that leaves the maps usable
         problem(path, check, message)
 
     if not np.isin(mask00, (0.0, 1.0)).all():
@@ -149,30 +155,37 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
             diff = np.abs(pngs[png].astype(int) - nocs_png(nocs, mask).astype(int))
             if diff.max() > tol.png_levels:
                 frac = (diff.max(-1) > tol.png_levels).mean()
-                note(f"differs from {paths[contract.LAYERS].name}'s {layer.name} quantised "
+                fail(f"differs from {paths[contract.LAYERS].name}'s {layer.name} quantised "
                      f"({100 * frac:.1f} % of pixels, up to {diff.max()} levels)", rel / paths[png].name)
     if contract.COLOR_01 in pngs:
         peel = to_uint8(linear_to_srgb(np.clip(contract.stack(ch, contract.EXR_PEEL_01), 0, 1)))
         peel[~mask] = contract.WHITE
         if np.abs(pngs[contract.COLOR_01].astype(int) - peel).max() > tol.png_levels:
-            note(f"differs from {paths[contract.LAYERS].name}'s peel_01 quantised",
+            fail(f"differs from {paths[contract.LAYERS].name}'s peel_01 quantised",
                  rel / paths[contract.COLOR_01].name)
-    check_color(pngs.get(contract.COLOR_00), mask, pose, out, record, rel / paths[contract.COLOR_00].name, note)
+    check_color(pngs.get(contract.COLOR_00), mask, camera, out, record, rel / paths[contract.COLOR_00].name, fail,
+                skip)
     # camera
     cam_name = rel / paths[contract.CAMERA].name
     if intr and not np.allclose(K, intr.get("K", K), rtol=0, atol=1e-9):
-        note(f"K {K.tolist()} differs from dataset.json's intrinsics {intr.get('K')}", cam_name, "camera")
+        fail(f"K {K.tolist()} differs from dataset.json's intrinsics {intr.get('K')}", cam_name, "camera")
     R = w2c[:3, :3]
     if (not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or abs(np.linalg.det(R) - 1) > 1e-6
             or not np.allclose(w2c[3], [0, 0, 0, 1])):
         bad("world_to_camera is not a rigid transform", cam_name, "camera")
     if not np.allclose(c2w @ w2c, np.eye(4), atol=1e-6):
         bad("camera_to_world is not the inverse of world_to_camera", cam_name, "camera")
+    pose_name = rel / paths[contract.POSE].name
+    if sorted(camera) != sorted(contract.CAMERA_KEYS):
+        fail(f"keys {sorted(camera)} differ from the contract's {sorted(contract.CAMERA_KEYS)}", cam_name, "camera")
+    if not isinstance(pose, dict) or sorted(pose) != ["position", "rotation"]:
+        fail("holds other keys than position and rotation (the original training code json-dumps it)",
+             pose_name, "camera")
     try:
-        if not np.allclose(cameras.from_unity(pose), w2c, atol=1e-6):
-            note("position/rotation disagree with world_to_camera", cam_name, "camera")
-    except (KeyError, TypeError, ValueError):
-        bad("position/rotation missing or malformed", cam_name, "camera")
+        if not np.allclose(cameras.from_unity(pose, centre, diag), w2c, atol=1e-6 * max(1.0, diag)):
+            fail("position/rotation disagree with world_to_camera", pose_name, "camera")
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        bad("position/rotation missing or malformed", pose_name, "camera")
     if record.get("nocs") and (not np.allclose(centre, record["nocs"]["centre"], atol=1e-9)
                                or abs(diag - record["nocs"]["diagonal"]) > 1e-9 * max(diag, 1)):
         bad("nocs transform differs from the manifest's", cam_name, "camera")
@@ -182,7 +195,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem) 
             "nocs": (nocs0, nocs1), "depth": (d0, d1), "exr": exr_name, "pose": cam_name.name}
 
 
-def check_color(color, mask, pose, out, record, name, bad) -> None:
+def check_color(color, mask, camera, out, record, name, bad, skip=lambda check, reason: None) -> None:
     """Away from the object (3 px), Color_00 is the background: white, or the recorded photo."""
     if color is None:
         return
@@ -191,8 +204,8 @@ def check_color(color, mask, pose, out, record, name, bad) -> None:
     far = ~ndimage.binary_dilation(mask, iterations=3)
     if not far.any():
         return
-    spec = pose.get("background")
-    if spec is None:
+    spec = camera.get("background")
+    if spec is None or spec.get("kind") == "white":
         expect = np.full_like(color, contract.WHITE)
     else:
         try:
@@ -204,9 +217,9 @@ def check_color(color, mask, pose, out, record, name, bad) -> None:
             image = open_source(desc).load(spec, color.shape[1], color.shape[0])
             expect = np.round(linear_to_srgb(image) * 255).astype(np.uint8)
         except Exception:
-            return  # the photo source is not at hand: nothing to compare with
+            return skip("Color_00 against the background photo", "photo source not at hand")
     diff = np.abs(color.astype(int) - expect.astype(int)).max(-1)[far]
     if (diff > 2).mean() > 0.001:
         bad(f"differs from the recorded background away from the object on {100 * (diff > 2).mean():.1f} % "
             "of those pixels (mask_00 disagrees with the object in Color_00, the image was altered, or "
-            "the CameraPose.json with the background record belongs to another view)", name)
+            "the Camera.json with the background record belongs to another view)", name)

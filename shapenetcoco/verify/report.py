@@ -1,8 +1,21 @@
-"""Verify's results: the tolerances of its checks, problems and the report."""
+"""Verify's results: the tolerances of its checks, problems, notes, skipped checks and the report.
+
+- a **problem** fails the run (exit 1);
+- a **note** is something verify saw and reports that does not make the data wrong
+  (a file another tool left beside ours); it fails only with ``--strict``;
+- a **skip** names a check that did not run and why (the mesh or the photo source is
+  not at hand, ``--quick``); it fails only with ``--strict``.
+
+Per instance, skips live in ``InstanceResult.stats["skipped"]`` (``[{"check", "reason"}]``)
+so that check functions handed only the stats dict can record them (:func:`record_skip`),
+and the ``--json`` report carries them with the instance's figures.
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+
+SKIPPED = "skipped"  # the stats key of an instance's skipped checks
 
 
 @dataclass(frozen=True)
@@ -29,29 +42,107 @@ class Problem:
 
 
 @dataclass
+class Note:
+    """Seen and reported, not a failure (unless ``--strict``)."""
+
+    path: str       # file or folder, relative to OUT
+    check: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Skip:
+    """A check that did not run: ``check`` names it for people, ``reason`` says why."""
+
+    check: str      # e.g. "Chamfer to the mesh", "geometry"
+    reason: str     # e.g. "mesh not found: pass --meshes DIR", "--quick"
+
+
+def record_skip(stats: dict, check: str, reason: str) -> None:
+    """Record in an instance's ``stats`` that ``check`` did not run (once per check and reason)."""
+    entry = {"check": check, "reason": reason}
+    skipped = stats.setdefault(SKIPPED, [])
+    if entry not in skipped:
+        skipped.append(entry)
+
+
+@dataclass
 class InstanceResult:
     key: str
     problems: list = field(default_factory=list)
     stats: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    def skip(self, check: str, reason: str) -> None:
+        """``check`` did not run on this instance, because ``reason``."""
+        record_skip(self.stats, check, reason)
+
+    def note(self, path, check: str, message: str) -> None:
+        self.notes.append(Note(str(path), check, message))
+
+    @property
+    def skipped(self) -> list[Skip]:
+        return [Skip(s["check"], s["reason"]) for s in self.stats.get(SKIPPED, ())]
+
+    def passed(self, strict: bool = False) -> bool:
+        return not self.problems and not (strict and (self.notes or self.skipped))
 
 
 class Report:
-    def __init__(self):
+    def __init__(self, strict: bool = False):
         self.problems: list[Problem] = []
+        self.notes: list[Note] = []
+        self.skips: list[Skip] = []  # checks not run on the whole dataset (e.g. geometry with --quick)
         self.instances: list[InstanceResult] = []
         self.in_progress: str | None = None
+        self.strict = strict
 
     def add(self, path, check, message):
         self.problems.append(Problem(str(path), check, message))
 
+    def note(self, path, check, message):
+        self.notes.append(Note(str(path), check, message))
+
+    def skip(self, check, reason):
+        if Skip(check, reason) not in self.skips:
+            self.skips.append(Skip(check, reason))
+
     @property
     def ok(self) -> bool:
-        return not self.problems and not any(r.problems for r in self.instances)
+        """No problem (and, with ``strict``, no note and no skipped check)."""
+        if self.problems or any(r.problems for r in self.instances):
+            return False
+        return not (self.strict and (self.all_notes() or self.not_checked()))
 
     def all_problems(self) -> list[Problem]:
         return self.problems + [p for r in self.instances for p in r.problems]
 
+    def all_notes(self) -> list[Note]:
+        return self.notes + [n for r in self.instances for n in r.notes]
+
+    def not_checked(self) -> list[tuple[Skip, int]]:
+        """Every check that did not run, once per (check, reason), with how many instances
+        it was skipped for (0: the whole dataset, e.g. ``--quick``)."""
+        counts: dict[Skip, int] = {s: 0 for s in self.skips}
+        for r in self.instances:
+            for s in r.skipped:
+                counts[s] = counts.get(s, 0) + 1
+        return list(counts.items())
+
+    def not_checked_text(self) -> list[str]:
+        """``"Chamfer to the mesh for 3 instances (mesh not found: pass --meshes DIR)"``, one per skip."""
+        lines = []
+        for s, n in self.not_checked():
+            scope = "" if n == 0 else f" for {n} instance{'s' if n != 1 else ''}"
+            lines.append(f"{s.check}{scope} ({s.reason})")
+        return lines
+
     def to_json(self) -> dict:
-        return {"ok": self.ok, "in_progress": self.in_progress,
+        return {"ok": self.ok, "strict": self.strict, "in_progress": self.in_progress,
                 "problems": [asdict(p) for p in self.all_problems()],
-                "instances": {r.key: {"ok": not r.problems, **r.stats} for r in self.instances}}
+                "notes": [asdict(n) for n in self.all_notes()],
+                # "all": skipped for the whole dataset (--quick); else the instances it was skipped for
+                "skipped": [{**asdict(s), "all": n == 0,
+                             "instances": [r.key for r in self.instances if s in r.skipped]}
+                            for s, n in self.not_checked()],
+                "instances": {r.key: {"ok": r.passed(self.strict), **r.stats} for r in self.instances}}

@@ -65,16 +65,53 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
         elif record["split"] not in members[key]:
             report.add(f"splits/{members[key][0]}.txt", "structure",
                        f"{key} is in split {members[key][0]} but the manifest says {record['split']}")
-    for split in contract.SPLITS:
-        for folder in sorted((out / split).glob("*/*")):
-            key = contract.instance_key(folder.parent.name, folder.name)
-            if key not in listed or listed[key]["split"] != split:
-                report.add(folder.relative_to(out), "structure",
-                           "instance folder without a manifest line (half-written or stray): remove it "
-                           "or re-run generate to finish it")
+    check_folders(out, listed, report)
     if meta is not None and meta.get("counts", {}).get("instances") not in (None, len(records)):
         report.add("dataset.json", "structure",
                    f"counts.instances is {meta['counts']['instances']} but the manifest lists {len(records)}")
+
+
+def foreign_message(name: str) -> str:
+    """The note on a file or folder that shapenetcoco did not write (verify leaves it alone)."""
+    if name.endswith(".cache"):
+        return "not written by shapenetcoco (a cache of the original X-NOCS loaders); left alone"
+    return "not written by shapenetcoco; left alone"
+
+
+def check_folders(out: Path, listed: dict[str, dict], report: Report) -> None:
+    """OUT's own entries, ``<split>/`` and ``<split>/<synset>/``: only folders there are ours.
+
+    Every directory ``<split>/<synset>/<model_id>`` is an instance folder and must have a
+    manifest line (else it is half-written or stray: a problem). Other files in the split and
+    synset folders (the original loaders' ``glob.cache``, ``all_glob.cache``, ``dirs.cache``)
+    and unknown entries of OUT are notes. Empty split and synset folders are fine: generate
+    makes ``<split>/<synset>/`` for every requested category. What lies inside an instance
+    folder is the instance check's business (a foreign file there is a problem).
+    """
+    known = set(contract.FOLDERS) | set(contract.FILES)
+    for entry in sorted(out.iterdir()):
+        if entry.name not in known:
+            report.note(entry.name, "structure", foreign_message(entry.name))
+    for split in contract.SPLITS:
+        root = out / split
+        if not root.exists():
+            continue
+        if not root.is_dir():
+            report.add(split, "structure", "is not a folder (the split's instances live in OUT/<split>/)")
+            continue
+        for synset in sorted(root.iterdir()):
+            if not synset.is_dir():
+                report.note(synset.relative_to(out), "structure", foreign_message(synset.name))
+                continue
+            for folder in sorted(synset.iterdir()):
+                if not folder.is_dir():
+                    report.note(folder.relative_to(out), "structure", foreign_message(folder.name))
+                    continue
+                key = contract.instance_key(synset.name, folder.name)
+                if key not in listed or listed[key]["split"] != split:
+                    report.add(folder.relative_to(out), "structure",
+                               "instance folder without a manifest line (half-written or stray): remove it "
+                               "or re-run generate to finish it")
 
 
 def generation_in_progress(out: Path) -> str | None:

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import subprocess
 from pathlib import Path
 
 import pytest
 
+from shapenetcoco.contract import VIEW_FILES
 from conftest import SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 
@@ -43,7 +43,7 @@ def test_disk_full_stops_then_resumes(tmp_path, workers):
         assert (1 if workers == "1" else 0) <= len(listed) < 6
         for record in listed:  # nothing half-written is listed
             folder = out / record["split"] / record["synset"] / record["model_id"]
-            assert len(list(folder.iterdir())) == 12
+            assert len(list(folder.iterdir())) == len(VIEW_FILES) * record["views"]
         assert not (out / ".partial").exists() or not any((out / ".partial").iterdir())
         subprocess.run(["mount", "-o", "remount,size=64m", str(disk)], check=True)
         again = run_cli("generate", out, *ARGS, "--workers", workers)

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from conftest import SMALL, instances, planes_mesh, run_cli
+from conftest import SMALL, instances, run_cli
 
 CUBE = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
 
@@ -23,7 +23,7 @@ CUBE = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
 def write_obj(path: Path, vertices, faces, header: str = "") -> Path:
     lines = [header] if header else []
     lines += [f"v {x} {y} {z}" for x, y, z in vertices]
-    lines += [f"vt 0 0\nvt 1 0\nvt 0 1" if i == 0 else "" for i in range(1)]
+    lines += ["vt 0 0\nvt 1 0\nvt 0 1" if i == 0 else "" for i in range(1)]
     lines += [f"f {a + 1}/1 {b + 1}/2 {c + 1}/3" for a, b, c in faces]
     path.write_text("\n".join(l for l in lines if l) + "\n")
     return path
@@ -160,11 +160,11 @@ def test_hostile_photos_skipped_and_recorded(tmp_path):
     result = run_cli("generate", out, "--meshes", meshes, "--category", "chairs", "--views", "20",
                      "--backgrounds", photos, *SMALL)
     assert result.returncode == 0, result.stderr
-    poses = [json.loads(p.read_text()) for p in out.rglob("*_CameraPose.json")]
+    poses = [json.loads(p.read_text()) for p in out.rglob("*_Camera.json")]
     used = {p["background"]["path"] for p in poses}
     assert used <= {"good.jpg", "cmyk.jpg", "deep16.png", "grey.png", "palette.png"}
-    warned = " ".join(w for p in poses for w in p.get("background_warnings", []))
-    assert warned and "background skipped" in result.stderr
+    warned = " ".join(w for p in poses for w in p["warnings"])
+    assert warned and "skipped background" in result.stderr
     for bad in ("truncated.jpg", "tiny.png", "bomb.png", "notes.jpg"):
         assert bad not in used
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from shapenetcoco.contract import VIEW_FILES
 from conftest import ROOT, SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 
@@ -60,7 +61,7 @@ def assert_consistent(out: Path) -> None:
     for line in data.splitlines():
         record = json.loads(line)
         folder = out / record["split"] / record["synset"] / record["model_id"]
-        assert len(list(folder.iterdir())) == 6 * record["views"]
+        assert len(list(folder.iterdir())) == len(VIEW_FILES) * record["views"]
 
 
 def finish_and_compare(out: Path, uninterrupted: Path, args=ARGS) -> None:
