@@ -221,3 +221,29 @@ def channel(channels: Mapping[str, np.ndarray], layer: ExrLayer) -> np.ndarray:
     """(H, W) array of a one-channel layer (masks, depths, hits)."""
     (name,) = layer.channel_names
     return channels[name]
+
+
+class UnsafePath(ValueError):
+    """A path read from a file (a manifest key, a job, a split list) that is not a plain
+    relative path inside its root."""
+
+
+def inside(root: str | Path, rel: str) -> Path:
+    """``root / rel`` for a path read from a file, checked as data: a non-empty relative
+    POSIX path with no ``..``, no empty or ``.`` parts, no NUL, whose resolved target
+    (symlinks followed) stays inside ``root``. Raises :class:`UnsafePath` otherwise;
+    nothing is opened."""
+    if not isinstance(rel, str) or not rel or "\x00" in rel or "\\" in rel:
+        raise UnsafePath(f"{rel!r} is not a plain relative path")
+    parts = rel.split("/")
+    if any(p in ("..", ".", "") for p in parts):
+        raise UnsafePath(f"{rel!r} is not a plain relative path inside {root}")
+    root = Path(root)
+    path = root.joinpath(*parts)
+    try:
+        resolved, base = path.resolve(), root.resolve()
+    except (OSError, RuntimeError) as exc:  # a symlink loop
+        raise UnsafePath(f"{rel!r} cannot be resolved inside {root}: {exc}") from None
+    if not resolved.is_relative_to(base):
+        raise UnsafePath(f"{rel!r} leads out of {root} (to {resolved})")
+    return path
