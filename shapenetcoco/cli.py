@@ -100,6 +100,7 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed,
                         backgrounds if backgrounds is not None else settings.background["kind"],
                         coco_annotations, split_text, split_file)
+        options.check_out_apart(out, input_roots(chosen.source, backgrounds))
         for warning in chosen.warnings:
             click.echo(warning, err=True)
         found_gpus = check_device(device) if device != "cpu" else 0
@@ -118,6 +119,10 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         fail_usage("generate", exc)
     summary = gen.run(runner, run)
     click.echo(summary.line(), err=True)
+    if summary.interrupted:
+        click.echo("interrupted: the instances listed are complete; run the same command again to finish",
+                   err=True)
+        sys.exit(130)
     if summary.stopped:
         click.echo(f"stopped: {summary.stopped}", err=True)
     if summary.views:
@@ -130,6 +135,18 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         click.echo(f"{summary.failed} instance(s) failed: see {out / contract.FAILURES}; "
                    "fix or remove them and run the same command again to retry", err=True)
     sys.exit(EXIT_STOPPED if summary.stopped else 1 if summary.failed else 0)
+
+
+def input_roots(source: dict, backgrounds: str | None) -> list[tuple[str, Path]]:
+    """The folders a run reads: mesh roots and the photo folder."""
+    roots = []
+    if source.get("kind") == "meshes":
+        roots.append(("--meshes", Path(source["root"])))
+    for entry in source.get("roots", [source] if source.get("kind") == "shapenet" else []):
+        roots.append(("--shapenet", Path(entry["root"])))
+    if backgrounds and Path(backgrounds).is_dir():
+        roots.append(("--backgrounds", Path(backgrounds)))
+    return roots
 
 
 @main.command()

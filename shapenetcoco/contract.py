@@ -247,3 +247,26 @@ def inside(root: str | Path, rel: str) -> Path:
     if not resolved.is_relative_to(base):
         raise UnsafePath(f"{rel!r} leads out of {root} (to {resolved})")
     return path
+
+
+def instance_paths(record: Mapping) -> list[str]:
+    """The file keys of a manifest record, each checked as data: a plain relative path that
+    belongs to this instance (its folder, its sources, its job). Raises UnsafePath."""
+    try:
+        synset, model_id, split = str(record["synset"]), str(record["model_id"]), str(record["split"])
+        files = record["files"]
+    except (KeyError, TypeError) as exc:
+        raise UnsafePath(f"manifest record lacks {exc}") from None
+    if split not in SPLITS or not isinstance(files, dict):
+        raise UnsafePath(f"manifest record of {synset}/{model_id} has split {split!r} or no files")
+    for part in (synset, model_id):
+        if not part or "/" in part or part in (".", "..") or "\x00" in part or "\\" in part:
+            raise UnsafePath(f"{part!r} is not a plain synset or model id")
+    key = instance_key(synset, model_id)
+    owned = (f"{instance_rel(split, key)}/", f"{source_rel(key)}/")
+    for rel in files:
+        if not isinstance(rel, str) or not (rel.startswith(owned) or rel == str(job_rel(key))):
+            raise UnsafePath(f"{rel!r} is not a file of instance {key}")
+        if any(p in ("..", ".", "") for p in rel.split("/")) or "\x00" in rel or "\\" in rel:
+            raise UnsafePath(f"{rel!r} is not a plain relative path")
+    return list(files)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Callable
 
@@ -52,26 +52,50 @@ class LocalExecutor:
 
     def run(self, spec: BuildSpec, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool],
             warn: Callable[[str], None] = lambda message: None) -> None:
+        """Build ``items``; on Ctrl-C (or any exception in the driver) kill every Blender worker
+        at once, report nothing more (an interrupted instance is neither made nor failed) and
+        re-raise."""
+        self.interrupted = False
+
         def task(item: MeshItem) -> None:
-            if stop():
+            if stop() or self.interrupted:
                 return
             try:
                 built = build_instance(spec, item, self.worker(), warn)
             except Exception as exc:  # every failure goes back to the driver
-                on_result(item, None, exc)
+                if not self.interrupted:
+                    on_result(item, None, exc)
             else:
-                on_result(item, built, None)
+                if not self.interrupted:
+                    on_result(item, built, None)
 
         try:
             if self.workers <= 1:
                 for item in items:
                     task(item)
             else:
-                with ThreadPoolExecutor(max_workers=self.workers) as pool:
-                    list(pool.map(task, items))
+                pool = ThreadPoolExecutor(max_workers=self.workers)
+                try:
+                    pending = {pool.submit(task, item) for item in items}
+                    while pending:  # short waits: a signal reaches this thread at once
+                        _, pending = wait(pending, timeout=0.25)
+                except BaseException:
+                    self.interrupt()
+                    raise
+                finally:
+                    pool.shutdown(wait=True, cancel_futures=True)
+        except BaseException:
+            self.interrupt()
+            raise
         finally:
             for proc in self.procs:
                 proc.close()
+
+    def interrupt(self) -> None:
+        """Stop reporting results and kill every Blender worker's process group now."""
+        self.interrupted = True
+        for proc in self.procs:
+            proc.interrupt()
 
 
 class RayExecutor:

@@ -80,6 +80,7 @@ class Summary:
     failures: list = field(default_factory=list)
     phases: dict = field(default_factory=dict)
     stopped: str | None = None  # why the run stopped before the end (disk full)
+    interrupted: bool = False   # Ctrl-C: the same command resumes
 
     def line(self) -> str:
         rate = self.views / self.seconds if self.seconds > 0 else 0.0
@@ -186,8 +187,13 @@ class Generator:
         mf.repair(manifest)
         mf.repair(out / contract.FAILURES)
         records: dict[str, dict] = {}
+        sources = {item.key: source_record(item) for item in self.items}
         for record in mf.read_lines(manifest):
             key = contract.record_key(record)
+            if key in sources and record.get("source") != sources[key]:
+                raise DatasetMismatch(f"{key} is listed in {manifest} as made from {record.get('source')} but "
+                                      f"that id now comes from {sources[key]}; resume with the same inputs "
+                                      "or choose a new OUT folder")
             folder = out / contract.instance_rel(record["split"], key)
             if folder.is_dir() and self.split_of.get(key, record["split"]) == record["split"]:
                 records[key] = record
@@ -337,6 +343,8 @@ class Generator:
 
         try:
             executor.run(self.spec(run), todo, on_result, lambda: bool(self.summary.stopped), warn=self.warn)
+        except KeyboardInterrupt:  # the executor has killed its workers; nothing half-made is listed
+            self.summary.interrupted = True
         finally:
             bar.close()
         shutil.rmtree(self.out / contract.PARTIAL_DIR, ignore_errors=True)

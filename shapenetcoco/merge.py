@@ -4,7 +4,9 @@ dataset whose manifest, splits and dataset.json are those a single run would hav
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import stat
 import sys
 from pathlib import Path
 
@@ -31,6 +33,30 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
     return json.loads(meta_path.read_text()), mf.read_lines(path / contract.MANIFEST)
 
 
+def check_files(records: dict[str, tuple[Path, dict]]) -> list[tuple[Path, str]]:
+    """(source file, key) of every file to merge, each key checked as data (a plain relative
+    path of its own instance, inside its shard, a regular file of the listed size)."""
+    plan = []
+    for key, (shard, record) in sorted(records.items()):
+        try:
+            rels = contract.instance_paths(record)
+            for rel in rels:
+                src = contract.inside(shard, rel)
+                info = os.stat(src, follow_symlinks=False)
+                if not stat.S_ISREG(info.st_mode):
+                    raise contract.UnsafePath(f"{rel!r} is not a regular file")
+                listed = record["files"][rel]
+                expected = listed.get("bytes") if isinstance(listed, dict) else None
+                if info.st_size != expected:
+                    raise MergeError(f"{src} has {info.st_size} bytes, {shard}'s manifest says {expected}")
+                plan.append((src, rel))
+        except contract.UnsafePath as exc:
+            raise MergeError(f"{shard}/{contract.MANIFEST}: {exc}; nothing was copied") from None
+        except FileNotFoundError as exc:
+            raise MergeError(f"{exc.filename} is missing (listed in {shard}'s manifest); nothing was copied") from None
+    return plan
+
+
 def merge(out: Path, shards: list[Path], move: bool = False) -> int:
     """Copy (or move) every instance of ``shards`` into ``out``; returns the instance count."""
     metas, records = [], {}
@@ -38,7 +64,10 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
         meta, lines = read_shard(shard)
         metas.append(meta)
         for record in lines:
-            key = contract.record_key(record)
+            try:
+                key = contract.record_key(record)
+            except (KeyError, TypeError):
+                raise MergeError(f"{shard}/{contract.MANIFEST}: a line without synset and model_id") from None
             if key in records:
                 raise MergeError(f"{key} is in two shards ({records[key][0]} and {shard})")
             records[key] = (shard, record)
@@ -49,15 +78,13 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
             raise MergeError(f"{shard} was made with other settings than {shards[0]} ({', '.join(changed)})")
     if out.exists() and any(out.iterdir()):
         raise MergeError(f"{out} is not empty: merge into a new folder")
+    plan = check_files(records)  # every key of every shard, before anything is copied
     out.mkdir(parents=True, exist_ok=True)
     transfer = shutil.move if move else shutil.copy2
-    for key, (shard, record) in sorted(records.items()):
-        for rel, info in record["files"].items():
-            src, dst = shard / rel, out / rel
-            if not src.is_file() or src.stat().st_size != info["bytes"]:
-                raise MergeError(f"{src} is missing or its size differs from {shard}'s manifest")
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            transfer(str(src), str(dst))
+    for src, rel in plan:
+        dst = out / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        transfer(str(src), str(dst))
     for shard in shards:  # every category folder of every split, empty ones included
         for split in contract.SPLITS:
             if (shard / split).is_dir():

@@ -74,8 +74,13 @@ def parse_workers(text: str) -> int | None:
 
 
 def check_out(out: Path) -> None:
-    """OUT is a folder (or can be created) that generate may write, with nothing in its way."""
+    """OUT is a folder (or can be created) that generate may write, with nothing in its way:
+    new, empty, or a shapenetcoco dataset (never a folder of someone else's files)."""
     out = Path(out)
+    try:
+        str(out).encode("utf-8")
+    except UnicodeEncodeError:
+        raise ArgError("OUT", f"{os.fsencode(out)!r} is not valid UTF-8; choose a folder name in UTF-8") from None
     if out.exists() and not out.is_dir():
         raise ArgError("OUT", f"{out} exists and is not a folder")
     parent = out.resolve().parent
@@ -90,6 +95,45 @@ def check_out(out: Path) -> None:
     for name in contract.FILES:
         if (out / name).is_dir():
             raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
+    if out.is_dir():
+        check_out_is_ours(out)
+
+
+def check_out_is_ours(out: Path) -> None:
+    """An existing OUT must be empty or a shapenetcoco dataset (dataset.json of ours)."""
+    import json
+
+    entries = sorted(os.listdir(out))
+    meta = out / contract.DATASET_JSON
+    if not entries or set(entries) <= {contract.LOCK, contract.LOGS_DIR, contract.PARTIAL_DIR}:
+        return  # new, or a first run killed before it wrote dataset.json
+    if not meta.exists():
+        shown = ", ".join(e + ("/" if (out / e).is_dir() else "") for e in entries[:6])
+        shown += ", ..." if len(entries) > 6 else ""
+        if {contract.MANIFEST, contract.SPLITS_DIR, contract.JOBS_DIR} & set(entries):
+            raise ArgError("OUT", f"{out} holds a dataset without its dataset.json (found: {shown}): its "
+                           "settings cannot be checked, so it is not resumed; restore dataset.json or use a "
+                           "new folder")
+        raise ArgError("OUT", f"{out} is not empty and not a shapenetcoco dataset (found: {shown}); "
+                       "generate writes only into a new or empty folder, or resumes its own datasets")
+    try:
+        record = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return  # unreadable: the resume check names it
+    if not (isinstance(record, dict) and str(record.get("format", "")).startswith("shapenetcoco-")):
+        raise ArgError("OUT", f"{meta} is not a shapenetcoco dataset record; use a new or empty folder")
+
+
+def check_out_apart(out: Path, roots: list[tuple[str, Path]]) -> None:
+    """OUT neither lies inside an input folder nor contains one (``roots``: (option, folder)):
+    a run must not read its own output, nor write among its inputs."""
+    target = Path(out).resolve()
+    for option, root in roots:
+        root = Path(root).resolve()
+        if target == root or target.is_relative_to(root):
+            raise ArgError("OUT", f"{out} lies inside the {option} folder {root}; put OUT elsewhere")
+        if root.is_relative_to(target):
+            raise ArgError("OUT", f"{out} contains the {option} folder {root}; put OUT elsewhere")
 
 
 def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,

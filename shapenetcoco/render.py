@@ -114,6 +114,16 @@ class WorkerProcess:
         self.proc.wait()
         self.proc = None
 
+    def interrupt(self) -> None:
+        """SIGKILL the worker's process group from any thread; the thread waiting for its
+        answer then sees the worker die (a RenderError)."""
+        proc = self.proc
+        if proc is not None:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
     def close(self) -> None:
         if self.alive():
             try:

@@ -1,0 +1,131 @@
+"""OUT is ours or empty; paths read from files stay in their root; Ctrl-C stops at once.
+
+Each test is one way a careless or hostile use could destroy or read what is not the
+tool's: a user's folder given as OUT, OUT inside (or around) the meshes, a dataset
+whose dataset.json was deleted, a non-UTF-8 OUT, manifest keys that point out of a
+shard, and an interrupted run with several workers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import trimesh
+
+from conftest import ROOT, SMALL, instances, run_cli
+
+TINY = ["--limit", "1", "--categories", "cars", "--views", "1", *SMALL]
+
+
+def one_line_error(result, *needles) -> str:
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+def test_a_users_folder_is_refused_and_left_alone(tmp_path):
+    user = tmp_path / "U"
+    (user / "train" / "photos" / "2024").mkdir(parents=True)
+    (user / "train" / "photos" / "2024" / "img.jpg").write_text("x")
+    (user / "notes.txt").write_text("mine")
+    line = one_line_error(run_cli("generate", user, *TINY), "not a shapenetcoco dataset", "notes.txt", "train/")
+    assert "new or empty folder" in line
+    assert (user / "train" / "photos" / "2024" / "img.jpg").read_text() == "x"
+    assert sorted(os.listdir(user)) == ["notes.txt", "train"]
+
+
+def test_a_dataset_without_dataset_json_is_not_resumed(tmp_path):
+    out = tmp_path / "out"
+    run_cli("generate", out, *TINY, check=0)
+    (out / "dataset.json").unlink()
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    one_line_error(run_cli("generate", out, *TINY), "without its dataset.json")
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_out_inside_or_around_the_meshes_is_refused(tmp_path):
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.box().export(str(meshes / "box.obj"))
+    args = ["--category", "chairs", "--views", "1", *SMALL]
+    one_line_error(run_cli("generate", meshes, "--meshes", meshes, *args), "not a shapenetcoco dataset")
+    one_line_error(run_cli("generate", meshes / "out", "--meshes", meshes, *args), "lies inside the --meshes folder")
+    assert sorted(os.listdir(meshes)) == ["box.obj"]
+    dataset = tmp_path / "dataset"
+    run_cli("generate", dataset, *TINY, check=0)  # a dataset that holds meshes (its sources/)
+    sources = next((dataset / "sources").glob("*"))
+    one_line_error(run_cli("generate", dataset, "--meshes", sources, *args), "contains the --meshes folder")
+
+
+def test_a_non_utf8_out_is_refused_up_front(tmp_path):
+    name = os.fsdecode(bytes(tmp_path) + b"/out-\xff")
+    proc = subprocess.run([sys.executable, "-m", "shapenetcoco.cli", "generate", name, *TINY], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    one_line_error(proc, "OUT", "UTF-8")
+
+
+def shard_with_key(tmp_path, key: str, data: bytes) -> Path:
+    shard = tmp_path / "shard"
+    run_cli("generate", shard, *TINY, check=0)
+    lines = [json.loads(line) for line in (shard / "manifest.jsonl").read_text().splitlines()]
+    lines[0]["files"][key] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+    (shard / "manifest.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    return shard
+
+
+def test_merge_checks_every_key_before_copying(tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "secret.txt").write_bytes(b"secret")
+    for key, data in (("train/../../outside/secret.txt", b"secret"), ("/dev/zero", b"")):
+        work = tmp_path / hashlib.sha256(key.encode()).hexdigest()[:8]
+        work.mkdir()
+        shard = shard_with_key(work, key, data)
+        for move in ([], ["--move"]):
+            merged = work / f"merged{len(move)}"
+            result = run_cli("merge", merged, shard, *move, timeout=60)
+            assert result.returncode == 2 and "nothing was copied" in result.stderr, result.stderr
+            assert not merged.exists() or not any(merged.iterdir())
+        assert (outside / "secret.txt").read_bytes() == b"secret"
+        assert instances(shard)  # the shard itself is untouched
+
+
+def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
+    """Slow renders (no denoiser, many samples) on two workers; SIGINT mid-render: the run ends
+    within 5 s, lists only complete instances, records no failure; the same command then
+    finishes with the files of an uninterrupted run."""
+    args = ["--limit", "2", "--categories", "cars", "--views", "2", "--width", "200", "--height", "150",
+            "--samples", "2048", "--denoise", "none", "--seed", "4", "--workers", "2", "--no-progress"]
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(out), *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # wait until both workers render
+        partial = out / ".partial"
+        if partial.is_dir() and len([p for p in partial.iterdir() if (p / "job.json").exists()]) >= 2:
+            break
+        time.sleep(0.2)
+    time.sleep(1.5)
+    sent = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    took = time.monotonic() - sent
+    assert took < 5.0, f"took {took:.1f} s to stop\n{stderr}"
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr
+    assert not (out / "failures.jsonl").exists() or not (out / "failures.jsonl").read_text().strip()
+    assert not (out / ".partial").exists() or not any((out / ".partial").iterdir())
+    run_cli("generate", out, *args, check=0)
+    fresh = tmp_path / "fresh"
+    run_cli("generate", fresh, *args, check=0)
+    assert {r["model_id"]: r["files"] for r in instances(out)} == {r["model_id"]: r["files"] for r in instances(fresh)}
