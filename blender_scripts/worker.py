@@ -44,9 +44,14 @@ import traceback
 
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-# this folder (pinning, baseline_peel) and the checkout above it, so that the worker uses the
-# shapenetcoco package beside it: the one whose render.py started it
-sys.path[:0] = [HERE, os.path.dirname(HERE)]
+# this folder (pinning, scene_setup, baseline_peel); run from a source checkout, also the
+# checkout, so that the worker uses the shapenetcoco package beside it. Installed, this
+# folder is shapenetcoco/blender_scripts/ and the package is importable as it is (its parent
+# must never go on sys.path: shapenetcoco/io/ would shadow the standard library's io).
+sys.path.insert(0, HERE)
+_CHECKOUT = os.path.dirname(HERE)
+if os.path.isfile(os.path.join(_CHECKOUT, "shapenetcoco", "__init__.py")):
+    sys.path.insert(1, _CHECKOUT)
 from pinning import claim_cores  # noqa: E402
 
 # before import bpy: TBB and Blender size their thread pools from the affinity mask (see pinning.py)

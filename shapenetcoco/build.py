@@ -10,6 +10,7 @@ writes. Everything it needs is in a picklable :class:`BuildSpec`.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -93,7 +94,7 @@ def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
     try:
         return str(contract.source_rel(item.key) / path.relative_to(partial / "source"))
     except ValueError:
-        return str(Path(item.path).resolve())
+        return os.path.realpath(item.path)
 
 
 def source_record(item: MeshItem) -> str | dict:
@@ -101,10 +102,10 @@ def source_record(item: MeshItem) -> str | dict:
     "root", "version"}`` (``--shapenet``), or ``{"procedural": [category, index, seed]}``."""
     if item.procedural is not None:
         return {"procedural": list(item.procedural)}
-    path = str(Path(item.path).resolve())
+    path = os.path.realpath(item.path)
     if item.root is None:
         return path
-    return {"kind": "shapenet", "path": path, "root": str(Path(item.root).resolve()), "version": item.version}
+    return {"kind": "shapenet", "path": path, "root": os.path.realpath(item.root), "version": item.version}
 
 
 def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
+from importlib import resources
 
-MANIFESTS = Path(__file__).resolve().parent.parent / "manifests"
+# the repository's manifests/ folder, shipped inside the package (pyproject: package-dir)
+MANIFESTS = resources.files("shapenetcoco.manifests")
 
 
 @dataclass(frozen=True)
@@ -41,13 +42,13 @@ def resolve_category(name: str) -> Category:
 
 
 def preset_names() -> list[str]:
-    return sorted(p.stem for p in (MANIFESTS / "variants").glob("*.json"))
+    return sorted(p.name[:-5] for p in (MANIFESTS / "variants").iterdir() if p.name.endswith(".json"))
 
 
 def load_preset(variant: str) -> dict:
     """The preset dict of a variant (manifests/variants/<variant>.json), comments dropped."""
     path = MANIFESTS / "variants" / f"{variant}.json"
-    if not path.is_file():
+    if variant not in preset_names():
         raise ValueError(f"unknown variant {variant!r} (known: {', '.join(preset_names())})")
     data = json.loads(path.read_text())
     return {k: v for k, v in data.items() if not k.startswith("_")}

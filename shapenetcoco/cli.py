@@ -7,6 +7,7 @@ before any work starts; a run where an instance failed exits 1.
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import click
@@ -97,9 +98,13 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
                                            distance, elevation, azimuth, layers, seed, half, engine)
         run = options.run_options(out, timeout, memory_limit, threads, no_pin, device, gpus, executor,
                                   ray_address, shard, progress=not no_progress)
-        chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed,
-                        backgrounds if backgrounds is not None else settings.background["kind"],
-                        coco_annotations, split_text, split_file)
+        with warnings.catch_warnings(record=True) as caught:  # discovery's warnings: one line each
+            warnings.simplefilter("always")
+            chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed,
+                            backgrounds if backgrounds is not None else settings.background["kind"],
+                            coco_annotations, split_text, split_file)
+        for caught_warning in caught:
+            click.echo(f"warning: {caught_warning.message}", err=True)
         options.check_out_apart(out, input_roots(chosen.source, backgrounds))
         for warning in chosen.warnings:
             click.echo(warning, err=True)

@@ -1,21 +1,33 @@
-"""Make a mesh ready for the Blender worker: validate it, compute its NOCS transform,
-convert formats Blender's OBJ importer does not read, write procedural models.
+"""Make a mesh ready for the Blender worker: check the input file, read it, write the
+canonical OBJ + MTL Blender imports, compute its NOCS transform; write procedural models.
 
 The NOCS transform (docs/design.md, "NOCS transform"): ``nocs = (p - centre) / diagonal + 0.5``
 with ``centre`` and ``diagonal`` of the tight axis-aligned bounding box of the
 vertices used by faces, in the file's own axes.
+
+Blender never reads a user's mesh, MTL or texture path: every non-procedural input (OBJ,
+PLY, GLB/GLTF, OFF, STL) is parsed here (``objcanon.py``, ``mtl.py``; trimesh for all but
+OBJ: ``meshconvert.py``) and written again into ``work/mesh/`` as ``model.obj`` +
+``model.mtl`` with checked copies of its textures (``textures.py``). The NOCS transform
+comes from the same parsed vertices and faces, so it is the transform of what is rendered.
+The input itself must be a regular file (a symlink to one is followed) of at most
+``meshconvert.MAX_MESH_BYTES``; anything else is a :class:`MeshError` saying what it is.
 """
 
 from __future__ import annotations
 
+import errno
+import os
 import shutil
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
+from . import meshconvert, mtl, objcanon
 from .sources.items import MeshItem
+from .textures import Rejected, TextureStage, describe_mode
 
 
 class MeshError(ValueError):
@@ -39,28 +51,92 @@ def nocs_transform(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     return (lo + hi) / 2.0, float(np.linalg.norm(hi - lo))
 
 
-def load_checked(path: Path) -> trimesh.Trimesh:
-    """Load with trimesh without merging or reordering; MeshError on anything unusable."""
+def read_mesh_file(path: Path) -> bytes:
+    """The bytes of the mesh file ``path``; MeshError unless it is a regular file within the limit."""
+    limit = meshconvert.MAX_MESH_BYTES
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
-    except IndexError as exc:
-        raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from exc
-    except Exception as exc:  # trimesh raises many types on bad files
-        raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}") from exc
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        st = os.stat(path)
+    except FileNotFoundError:
+        broken = " (a broken link)" if os.path.islink(path) else ""
+        raise MeshError(f"mesh {path} does not exist{broken}") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise MeshError(f"mesh {path} is a symlink loop, not a mesh") from None
+        raise MeshError(f"cannot read mesh {path}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise MeshError(f"mesh {path} {describe_mode(st.st_mode)}, not a mesh")
+    if st.st_size > limit:
+        raise MeshError(f"mesh {path} is {st.st_size >> 20} MiB, over the {limit >> 20} MiB limit for one file")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise MeshError(f"cannot read mesh {path}: {exc.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            raise MeshError(f"mesh {path} is not a regular file, not a mesh")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise MeshError(f"mesh {path} is over the {limit >> 20} MiB limit for one file")
+    return data
+
+
+def canonical(path: Path, root: Path, out: Path) -> tuple[objcanon.Canon, list[str]]:
+    """Parse the mesh file ``path`` into a Canon whose textures are staged into ``out``."""
+    data = read_mesh_file(path)
+    stage = TextureStage(root, out)
+    if path.suffix.lower() == ".obj":
+        try:
+            parsed = objcanon.parse_obj(data)
+        except objcanon.ObjParseError as exc:
+            if "missing vertices" in str(exc):
+                raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from None
+            raise MeshError(f"cannot read mesh {path}: {exc}") from None
+        canon = parsed.canon
+        if parsed.material_names:
+            canon.materials = mtl.obj_materials(path, parsed, stage)
+        if parsed.skipped_faces:
+            stage.warn(f"{parsed.skipped_faces} face line(s) could not be read and were skipped (the first on "
+                       f"line {parsed.first_skipped})")
+    else:
+        try:
+            canon = meshconvert.load(path, data, stage)
+        except Rejected as exc:
+            raise MeshError(f"cannot read mesh {path}: {exc}") from None
+        except IndexError as exc:
+            raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from exc
+        except Exception as exc:  # trimesh raises many types on bad files
+            raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}") from exc
+    return canon, stage.warnings
+
+
+def check(canon: objcanon.Canon, path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """(triangles, centre, diagonal) of a renderable Canon; MeshError naming what is wrong."""
+    v = canon.vertices
+    if len(canon.sizes) == 0:
         raise MeshError(f"mesh {path} has no faces")
-    vertices = np.asarray(loaded.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
+    if not np.isfinite(v).all():
         raise MeshError(f"mesh {path} has NaN or infinite vertex coordinates")
-    return loaded
+    if np.abs(v).max() > 3e38:
+        raise MeshError(f"mesh {path} has vertex coordinates beyond single precision (over 3e38)")
+    if canon.v.min() < 0 or canon.v.max() >= len(v):
+        raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)")
+    tri = canon.triangles()
+    centre, diagonal = nocs_transform(v, tri)
+    if not diagonal > 0:
+        raise MeshError(f"mesh {path} has a zero-size bounding box (all vertices at one point)")
+    areas = np.linalg.norm(np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]]), axis=1)
+    if not (areas > 1e-12 * diagonal ** 2).any():
+        raise MeshError(f"mesh {path} has only zero-area (degenerate) faces: nothing to render")
+    return tri, centre, diagonal
 
 
 def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh:
     """Validate and stage one instance's mesh.
 
     Procedural models are written (OBJ+MTL+texture) into ``source_dir``, the
-    folder that becomes ``OUT/sources/<synset>/<model_id>/``. Non-OBJ files are
-    converted to OBJ in ``work/mesh``; OBJ files are imported where they are.
+    folder that becomes ``OUT/sources/<synset>/<model_id>/``. Every other mesh is parsed
+    and written as the canonical OBJ + MTL (``objcanon.py``) with its checked textures
+    into ``work/mesh``, which is what the worker imports.
     """
     if item.procedural is not None:
         from .sources import procedural
@@ -72,30 +148,13 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         centre, diagonal = nocs_transform(model.vertices, model.faces)
         return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices), ())
     path = Path(item.path)
-    mesh = load_checked(path)
-    centre, diagonal = nocs_transform(np.asarray(mesh.vertices), np.asarray(mesh.faces))
-    if not diagonal > 0:
-        raise MeshError(f"mesh {path} has a zero-size bounding box (all vertices at one point)")
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    if f.max() >= len(v) or f.min() < 0:
-        raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)")
-    areas = np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    if not (areas > 1e-12 * diagonal ** 2).any():
-        raise MeshError(f"mesh {path} has only zero-area (degenerate) faces: nothing to render")
-    warnings: list[str] = []
-    if path.suffix.lower() == ".obj":
-        from .textures import sanitise
-
-        obj, warnings = sanitise(path, Path(item.asset_root or path.parent), work)
-    else:
-        out = work / "mesh"
-        if out.exists():
-            shutil.rmtree(out)
-        out.mkdir(parents=True)
-        try:
-            full = trimesh.load(str(path), force="mesh", process=False)
-            obj = out / "model.obj"
-            full.export(str(obj), file_type="obj", include_texture=True)
-        except Exception as exc:
-            raise MeshError(f"cannot convert {path} to OBJ: {type(exc).__name__}: {exc}") from exc
-    return PreparedMesh(obj, centre, diagonal, len(mesh.faces), len(mesh.vertices), tuple(warnings))
+    out = work / "mesh"
+    if out.is_symlink() or out.is_file():
+        out.unlink()
+    elif out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    canon, warnings = canonical(path, Path(item.asset_root or path.parent), out)
+    tri, centre, diagonal = check(canon, path)
+    obj = objcanon.write(canon, out)
+    return PreparedMesh(obj, centre, diagonal, len(tri), len(canon.vertices), tuple(warnings))

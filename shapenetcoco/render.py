@@ -14,9 +14,12 @@ import signal
 import subprocess
 import sys
 import time
+from importlib import resources
 from pathlib import Path
 
-WORKER_SCRIPT = Path(__file__).resolve().parent.parent / "blender_scripts" / "worker.py"
+# the repository's blender_scripts/ folder, shipped inside the package (pyproject: package-dir);
+# wheels install unzipped, so the resource is a real file
+WORKER_SCRIPT = Path(str(resources.files("shapenetcoco.blender_scripts") / "worker.py"))
 
 
 class RenderError(RuntimeError):
@@ -37,6 +40,9 @@ class WorkerProcess:
         self._buffer = b""
 
     def start(self) -> None:
+        if os.environ.get("SHAPENETCOCO_NO_BLENDER"):  # the test suite's guard of its blender marker
+            raise RenderError("starting Blender is disabled (SHAPENETCOCO_NO_BLENDER is set; in the tests: "
+                              "this test starts Blender, mark it with @pytest.mark.blender)")
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         log = open(self.log_path, "ab")
         env = dict(os.environ)

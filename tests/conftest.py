@@ -44,14 +44,13 @@ def furniture_dir() -> Path:
     target.mkdir(parents=True, exist_ok=True)
     debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
     if not debs:
-        fetch = ["apt-get", "download", "sweethome3d-furniture"]
-        if subprocess.run(fetch, cwd=ASSETS, capture_output=True).returncode != 0:
-            # a fresh machine may have no package lists yet
-            subprocess.run(["apt-get", "update", "-qq"], capture_output=True)
-            done = subprocess.run(fetch, cwd=ASSETS, capture_output=True, text=True)
-            if done.returncode != 0:
-                pytest.fail("cannot fetch Debian's sweethome3d-furniture (real test meshes): "
-                            f"{done.stderr.strip()}; or set SHAPENETCOCO_SH3D to an unpacked copy")
+        # downloads the .deb into tests/.assets (nothing is installed)
+        done = subprocess.run(["apt-get", "download", "sweethome3d-furniture"], cwd=ASSETS, capture_output=True,
+                              text=True)
+        if done.returncode != 0:
+            pytest.fail("cannot fetch Debian's sweethome3d-furniture (the real test meshes): "
+                        f"{done.stderr.strip()[-300:]}; run apt-get update first, or set SHAPENETCOCO_SH3D "
+                        "to an unpacked copy", pytrace=False)
         debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
     subprocess.run(["dpkg", "-x", str(debs[0]), str(target)], check=True)
     return next(target.rglob("Scopia.sh3f")).parent
@@ -122,3 +121,40 @@ def procedural_dataset(tmp_path_factory) -> Path:
 
 def instances(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines() if line.strip()]
+
+
+# ------------------------------------------------------------------ the blender marker
+#
+# A test "starts Blender" when it uses a dataset fixture, or its module runs `generate`
+# or a WorkerProcess anywhere; such tests get the `blender` marker, so that
+# `pytest -m "not blender"` runs the pure-Python rest in seconds. To keep the marker
+# honest, every other test runs with SHAPENETCOCO_NO_BLENDER=1, which makes starting a
+# Blender worker fail with a message naming the marker.
+
+BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "real_meshes", "offset_dataset", "plain", "coco",
+                    "tiny", "outputs"}
+BLENDER_CALLS = ('"generate"', "WorkerProcess(", "'generate'", "merge_shards(")
+
+
+def starts_blender(item) -> bool:
+    import inspect
+
+    if BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return True
+    try:
+        source = inspect.getsource(item.module)
+    except (OSError, TypeError, AttributeError):
+        return True  # cannot tell: keep it out of the fast run
+    return any(call in source for call in BLENDER_CALLS)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("blender") is None and starts_blender(item):
+            item.add_marker(pytest.mark.blender)
+
+
+@pytest.fixture(autouse=True)
+def _no_blender_unless_marked(request, monkeypatch):
+    if request.node.get_closest_marker("blender") is None:
+        monkeypatch.setenv("SHAPENETCOCO_NO_BLENDER", "1")

@@ -106,3 +106,17 @@ def test_modules_are_small():
         if lines > MAX_LINES and "long because" not in doc.lower():
             long.append(f"{path.relative_to(ROOT)}: {lines} lines")
     assert not long, "modules over 500 lines without a reason in their docstring:\n" + "\n".join(long)
+
+
+def test_every_package_is_shipped():
+    """pyproject lists packages explicitly (two of them live outside shapenetcoco/): a new
+    package folder must be added there, or the wheel would lack it."""
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    on_disk = {module_name(p.parent) for p in PACKAGE.rglob("__init__.py")}
+    assert on_disk - listed == set(), f"packages missing from pyproject.toml: {sorted(on_disk - listed)}"
+    mapped = config["package-dir"]
+    for name in ("shapenetcoco.blender_scripts", "shapenetcoco.manifests"):
+        assert name in listed and (ROOT / mapped[name] / "__init__.py").is_file()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -337,19 +336,11 @@ def test_ply_reads_back(coco, tmp_path):
 
 
 def chromium() -> str:
-    """Debian's chromium, installed with apt-get when missing (CI runs as root)."""
+    """A headless Chromium for the HTML viewer test; the tests never install one."""
     found = shutil.which("chromium") or shutil.which("chromium-browser")
-    if found:
-        return found
-    install = ["apt-get", "install", "-y", "-qq", "chromium"]
-    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    if subprocess.run(install, capture_output=True, env=env).returncode != 0:
-        subprocess.run(["apt-get", "update", "-qq"], capture_output=True, env=env)
-        done = subprocess.run(install, capture_output=True, text=True, env=env)
-        if done.returncode != 0:
-            pytest.fail(f"cannot install Debian's chromium for the HTML test: {done.stderr.strip()[-500:]}")
-    found = shutil.which("chromium")
-    assert found, "chromium installed but not on PATH"
+    if not found:
+        pytest.fail("the HTML viewer test needs Chromium: apt-get install chromium (README, Two commands)",
+                    pytrace=False)
     return found
 
 

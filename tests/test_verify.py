@@ -376,3 +376,221 @@ def test_mesh_lookup_layouts(tmp_path):
     kept = touch(tmp_path / "kept" / "mesh.ply")
     assert find_mesh(out, dict(record, source=str(kept)), tmp_path / "jail") == (kept, "")
     assert find_mesh(out, dict(record, source=str(kept)), None) == (kept, "")
+
+
+# ---------------------------------------------------------------- paths from the manifest are data
+
+
+def add_manifest_file(out: Path, rel: str, info: dict) -> None:
+    """Add ``rel: info`` to the first instance's "files" (nothing else is touched or read)."""
+    lines = [json.loads(l) for l in (out / "manifest.jsonl").read_text().splitlines() if l.strip()]
+    lines.sort(key=lambda r: r["model_id"])
+    lines[0]["files"][rel] = info
+    (out / "manifest.jsonl").write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in lines))
+
+
+@pytest.mark.parametrize("kind", ["regular", "fifo"])
+def test_manifest_key_out_of_the_dataset_is_refused(procedural_dataset, tmp_path, kind):
+    """``train/../../outside/secret.txt`` with its true sha256 and size: refused, named, never read
+    (as a FIFO, opening it would block verify for ever)."""
+    import os
+
+    out = tmp_path / "ds" / "out"
+    shutil.copytree(procedural_dataset, out)
+    secret = tmp_path / "ds" / "outside" / "secret.txt"
+    secret.parent.mkdir()
+    data = b"not part of the dataset\n"
+    secret.write_bytes(data)
+    key = "train/../../outside/secret.txt"
+    assert (out / key).resolve() == secret.resolve()
+    add_manifest_file(out, key, {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)})
+    if kind == "fifo":
+        secret.unlink()
+        os.mkfifo(secret)
+    for args in ([], ["--quick"]):
+        result = run_cli("verify", out, *args, "--no-progress", timeout=120)
+        assert result.returncode == 1, result.stdout + result.stderr
+        lines = [l for l in result.stdout.splitlines() if key in l]
+        assert len(lines) == 1 and lines[0].startswith(f"FAIL structure: {key}: "), result.stdout
+        assert "not a path inside the dataset" in lines[0] and "not read" in lines[0]
+        assert "Traceback" not in result.stderr
+
+
+def test_device_key_does_not_hang(procedural_dataset, tmp_path):
+    """``/dev/zero`` with ``bytes: 0``: a problem line at once (hashing it would never end)."""
+    import time
+
+    out = tmp_path / "ds"
+    shutil.copytree(procedural_dataset, out)
+    add_manifest_file(out, "/dev/zero", {"sha256": hashlib.sha256(b"").hexdigest(), "bytes": 0})
+    start = time.monotonic()
+    result = run_cli("verify", out, "--quick", "--no-progress", timeout=60)
+    assert time.monotonic() - start < 30
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert any(l.startswith("FAIL structure: /dev/zero: ") for l in result.stdout.splitlines()), result.stdout
+
+
+def test_fifo_in_instance_folder_does_not_hang(procedural_dataset, tmp_path):
+    import os
+
+    out = tmp_path / "ds"
+    shutil.copytree(procedural_dataset, out)
+    _, folder = first_instance(out)
+    target = folder / "frame_00000001_Layers.exr"
+    target.unlink()
+    os.mkfifo(target)
+    result = run_cli("verify", out, "--no-progress", timeout=120)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "frame_00000001_Layers.exr: not a regular file" in result.stdout, result.stdout
+
+
+@pytest.mark.parametrize("field,value", [("model_id", "../../escaped"), ("split", "../train"),
+                                         ("synset", "/etc"), ("views", 10 ** 12), ("files", "x")])
+def test_unsafe_record_is_one_problem(procedural_dataset, tmp_path, field, value):
+    out = tmp_path / "ds"
+    shutil.copytree(procedural_dataset, out)
+    lines = records(out)
+    lines[0][field] = value
+    (out / "manifest.jsonl").write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in lines))
+    result = run_cli("verify", out, "--no-progress", timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stdout + result.stderr
+    named = [l for l in result.stdout.splitlines() if l.startswith("FAIL structure: manifest.jsonl:1: ")]
+    assert len(named) == 1 and field in named[0] and "not checked" in named[0], result.stdout
+
+
+def test_unexpected_error_is_one_problem_line(procedural_dataset, tmp_path, monkeypatch):
+    """An error no check foresaw stops that instance's checks with one line, not the run."""
+    from shapenetcoco.verify import instance
+
+    def broken(*args, **kwargs):
+        raise np.linalg.LinAlgError("Singular matrix")
+
+    monkeypatch.setattr(instance, "check_geometry", broken)
+    report = verify(procedural_dataset, progress=False)
+    assert not report.ok
+    lines = [f"{p.check}: {p.path}: {p.message}" for p in report.all_problems()]
+    assert len(lines) == len(report.instances), lines
+    assert all(l.startswith("geometry: ") and "LinAlgError: Singular matrix" in l for l in lines), lines
+
+
+def test_malformed_camera_is_named(procedural_dataset, tmp_path):
+    out = tmp_path / "ds"
+    shutil.copytree(procedural_dataset, out)
+    _, folder = first_instance(out)
+    cam = folder / "frame_00000000_Camera.json"
+    data = json.loads(cam.read_text())
+    data["K"] = [[1.0]]
+    cam.write_text(json.dumps(data))
+    resign(out)
+    result = run_cli("verify", out, "--no-progress", timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "frame_00000000_Camera.json: unreadable camera" in result.stdout, result.stdout
+
+
+# ---------------------------------------------------------------- numerics: DLT, Chamfer, background
+
+
+def test_dlt_degenerate_points():
+    from shapenetcoco.verify.geometry import dlt_degenerate
+    from shapenetcoco.verify.report import Tolerances
+
+    rng = np.random.default_rng(0)
+    tol = Tolerances()
+    assert dlt_degenerate(rng.uniform(size=(11, 3)), 1.0, tol) == "fewer than 12 points in a view"
+    plane = np.c_[rng.uniform(size=(500, 2)), np.zeros(500)] @ np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    assert dlt_degenerate(plane, 1.0, tol) == "nearly coplanar points in a view"
+    line = np.outer(rng.uniform(size=100), [1.0, 2.0, 3.0])
+    assert dlt_degenerate(line, 1.0, tol) == "nearly coplanar points in a view"
+    assert dlt_degenerate(rng.uniform(size=(500, 3)), 1.0, tol) is None
+
+
+def test_wrong_mesh_fails_the_one_way_chamfer(clean, tmp_path):
+    """The two instances' carried meshes swapped (checksums rewritten): their maps are far from the mesh."""
+    out = tmp_path / "ds"
+    shutil.copytree(clean, out)
+    a, b = sorted(records(out), key=lambda r: r["model_id"])
+    pa, pb = (out / "sources" / r["synset"] / r["model_id"] / "model.obj" for r in (a, b))
+    ta, tb = pa.read_bytes(), pb.read_bytes()
+    pa.write_bytes(tb)
+    pb.write_bytes(ta)
+    resign(out)
+    report = verify(out, progress=False)
+    assert not report.ok
+    far = [p for p in report.all_problems() if "far from the mesh surface" in p.message]
+    assert len(far) == 2, [f"{p.path}: {p.message}" for p in report.all_problems()]
+
+
+def test_rgb_filter_matches_the_render_settings():
+    """verify's reach of the RGB filter is the shaded render's filter (blender_scripts/scene_setup.py)."""
+    import ast
+
+    from conftest import ROOT
+    from shapenetcoco.verify.mesh import RGB_FILTER_WIDTH_PX
+
+    tree = ast.parse((ROOT / "blender_scripts" / "scene_setup.py").read_text())
+    shading = next(n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "set_shading_quality")
+    values = {t.attr: n.value.value for n in ast.walk(shading) if isinstance(n, ast.Assign)
+              for t in n.targets if isinstance(t, ast.Attribute) and isinstance(n.value, ast.Constant)}
+    assert values["pixel_filter_type"] == "BLACKMAN_HARRIS" and values["filter_width"] == RGB_FILTER_WIDTH_PX
+
+
+def sliver_scene():
+    """A 40x30 view of a triangle seen nearly edge-on: thinner than a pixel, so no pixel centre of
+    the mask hits it, while the antialiased RGB shows it as a faint line."""
+    from shapenetcoco.verify.mesh import edge_footprint
+
+    K = np.array([[40.0, 0, 19.5], [0, 40.0, 14.5], [0, 0, 1]])
+    w2c = np.eye(4)
+    w2c[2, 3] = 3.0
+    vertices = np.array([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.004, 0.3]])
+    edges = np.array([[0, 1], [1, 2], [0, 2]])
+    return K, w2c, vertices, edges, edge_footprint(vertices, edges, K, w2c, (30, 40))
+
+
+def test_edge_footprint_marks_thin_geometry():
+    K, w2c, vertices, edges, marks = sliver_scene()
+    # the line v = 14.5..14.55, u = 6.2..32.8 reaches the centres of rows 14 and 15 (within 0.75 px);
+    # the marks are conservative by up to a pixel more
+    assert marks[14:16, 6:34].all()
+    rows, cols = np.nonzero(marks)
+    assert set(rows) <= {13, 14, 15, 16} and cols.min() >= 4 and cols.max() <= 35
+
+
+def test_background_check_near_thin_geometry():
+    """Color_00 differing along a sliver the mask misses: explained by the mesh; without it only
+    named as not checked; a blob no geometry reaches still fails."""
+    from shapenetcoco.verify.instance import THIN, check_color
+
+    K, w2c, vertices, edges, _ = sliver_scene()
+
+    class Mesh:
+        reason = "mesh not found: pass --meshes DIR"
+
+        def __init__(self, present):
+            self.present = present
+            self.vertices = vertices
+
+        def get(self):
+            return self if self.present else None
+
+        def edges(self):
+            return edges
+
+    mask = np.zeros((30, 40), dtype=bool)
+    mask[14, 6:9] = True  # where the sliver is thickest a few pixel centres are hit
+    color = np.full((30, 40, 3), 255, dtype=np.uint8)
+    color[14, 9:33] = 200  # the rest of the sliver: partial coverage, away from the mask
+    camera = {"background": {"kind": "white"}}
+
+    def run(image, mesh):
+        failed, skipped = [], []
+        check_color(image, mask, camera, None, {}, "Color_00.png", lambda m, n: failed.append(m),
+                    lambda c, r: skipped.append((c, r)), mesh=mesh, K=K, w2c=w2c)
+        return failed, skipped
+
+    assert run(color, Mesh(True)) == ([], [])
+    assert run(color, Mesh(False)) == ([], [(THIN, "mesh not found: pass --meshes DIR")])
+    blob = color.copy()
+    blob[2:8, 30:38] = 40
+    failed, _ = run(blob, Mesh(True))
+    assert len(failed) == 1 and "where no geometry of the mesh reaches" in failed[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -9,12 +10,24 @@ from pathlib import Path
 from ..contract import instance_key
 
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]+")
+MAX_ID = 120
 
 
 def safe_id(text: str) -> str:
-    """A model id usable as one folder name: no separators, no '..', no leading dot."""
-    cleaned = SAFE_ID.sub("_", text).strip("._") or "model"
-    return cleaned[:120]
+    """A model id usable as one folder name: ASCII letters, digits, ``.``, ``_``, ``-`` (runs of
+    anything else become one ``_``), no leading or trailing dot or ``_``, at most 120 characters.
+
+    A text with nothing usable becomes ``model-<8 hex of its sha256>``, and a longer one keeps
+    its first 111 characters and ``-<8 hex>``, so such texts do not all end up one id. Distinct
+    texts can still meet (``a b`` and ``a_b``): callers that need distinct ids check for that.
+    """
+    cleaned = SAFE_ID.sub("_", text).strip("._")
+    digest = hashlib.sha256(text.encode("utf-8", "surrogateescape")).hexdigest()[:8]
+    if not cleaned:
+        return f"model-{digest}"
+    if len(cleaned) > MAX_ID:
+        return f"{cleaned[:MAX_ID - 9]}-{digest}"
+    return cleaned
 
 
 @dataclass(frozen=True)

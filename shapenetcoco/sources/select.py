@@ -131,15 +131,24 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tup
         raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
     items: list[MeshItem] = []
     if mesh_dir is not None:
-        if not Path(mesh_dir).is_dir():
+        try:
+            is_dir = Path(mesh_dir).is_dir()
+        except OSError as exc:
+            raise ArgError("--meshes", f"{mesh_dir} cannot be read ({exc.strerror or exc})") from None
+        if not is_dir:
             raise ArgError("--meshes", f"{mesh_dir} is not a folder")
+        if meshfolder.is_dataset(Path(mesh_dir)):
+            raise ArgError("--meshes", f"{mesh_dir} is a shapenetcoco dataset (output), not a folder of meshes")
         if not category:
             raise ArgError("--category", "required with --meshes (e.g. --category chairs)")
         try:
             cat = catalog.resolve_category(category)
         except ValueError as exc:
             raise ArgError("--category", str(exc)) from None
-        items = meshfolder.list_models(Path(mesh_dir), cat, limit)
+        try:
+            items = meshfolder.list_models(Path(mesh_dir), cat, limit)
+        except meshfolder.MeshFolderError as exc:
+            raise ArgError("--meshes", str(exc)) from None
         if not items:
             raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
         return items, [cat], {"kind": "meshes", "root": str(Path(mesh_dir).resolve()), "category": cat.name}

@@ -14,9 +14,14 @@ Checks (docs/accuracy.md gives each tolerance and the measurement behind it):
 - geometry: every pixel's NOCS point, mapped to the world, projects back onto
   that pixel at the recorded depth; points of one view that another view sees
   unoccluded agree with its depth; the DLT of the NOCS correspondences
-  recovers the camera; the union of all views' points matches the mesh
-  surface (Chamfer x100; the mesh from the dataset's sources/, ``--meshes`` or the
-  recorded path).
+  recovers the camera (not judged where a view's points are too few or nearly
+  coplanar: the DLT is degenerate there); the union of all views' points lies on the
+  mesh surface (one-way Chamfer x100; the paper's two-way figure is reported; the mesh
+  from the dataset's sources/, ``--meshes`` or the recorded path).
+
+Paths read from the manifest are data: one that leads out of OUT, or names anything but a
+regular file, is a problem line and is never opened. An error no check foresaw ends the
+checks of its instance with one problem line, never the whole run.
 
 Besides problems (``FAIL``), verify reports notes (``NOTE``: files it did not write
 and leaves alone, such as the original X-NOCS loaders' ``*.cache``) and names every
@@ -40,7 +45,7 @@ import numpy as np
 from .. import contract
 from .instance import check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
-from .structure import check_structure, generation_in_progress, read_dataset
+from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset
 
 __all__ = ["verify", "command", "Report", "Problem", "Note", "Skip", "InstanceResult", "Tolerances"]
 
@@ -59,12 +64,13 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
     meta, records = read_dataset(out, report)
     check_structure(out, meta, records, report)
     partial = out / contract.PARTIAL_DIR
-    if partial.exists() and any(partial.iterdir()):
+    if partial.is_dir() and not partial.is_symlink() and any(partial.iterdir()):
         report.add(contract.PARTIAL_DIR, "structure", "unfinished instances are being written or were left by a "
                    "killed run (re-run generate to finish)")
     if quick and records:
         report.skip("geometry", "--quick")
-    tasks = [(out, r, meta or {}, quick, tol, mesh_root) for r in records]
+    # a record naming paths outside OUT is one structure problem already (read_dataset)
+    tasks = [(out, r, meta or {}, quick, tol, mesh_root) for r in records if not r.get(UNSAFE)]
     bar = tqdm(total=len(tasks), unit="inst", desc="verify", disable=not progress, file=sys.stderr)
     if workers > 1 and len(tasks) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
@@ -87,8 +93,9 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
 @click.option("--meshes", "mesh_root", type=click.Path(path_type=Path),
               help="Folder of the source meshes when they moved: DIR/<synset>/<model_id>/model.obj "
                    "(ShapeNet), DIR/<model_id>/model.obj, DIR/<model_id>.<ext>, ... (README \"Verify\").")
-@click.option("--chamfer-max", type=float, default=Tolerances.chamfer_x100, show_default=True,
-              help="Largest Chamfer x100 between the views' union and the mesh.")
+@click.option("--chamfer-max", type=float, default=Tolerances.chamfer_to_mesh_x100, show_default=True,
+              help="Largest one-way Chamfer x100 from the views' union to the mesh surface "
+                   "(docs/accuracy.md, \"Verify tolerances\").")
 @click.option("--strict", is_flag=True, help="Notes and checks that could not run fail too.")
 @click.option("--no-progress", is_flag=True)
 def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_progress):
@@ -104,7 +111,7 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
         usage_error("--chamfer-max: must be a positive number")
     if mesh_root is not None and not mesh_root.is_dir():
         usage_error(f"--meshes: {mesh_root} is not a folder")
-    tol = Tolerances(chamfer_x100=chamfer_max)
+    tol = Tolerances(chamfer_to_mesh_x100=chamfer_max)
     report = verify(out, quick=quick, workers=workers, progress=not no_progress, tol=tol,
                     mesh_root=str(mesh_root) if mesh_root else None, strict=strict)
     if json_path:
@@ -128,6 +135,10 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
         summary += f", {n_notes} note{'s' if n_notes != 1 else ''}"
     if chamfers:
         summary += f"; Chamfer x100 median {np.median(chamfers):.3g}, max {max(chamfers):.3g}"
+        to_mesh = [r.stats["chamfer_to_mesh_x100"] for r in report.instances
+                   if r.stats.get("chamfer_to_mesh_x100") is not None]
+        if to_mesh:
+            summary += f" (one-way to the mesh surface: max {max(to_mesh):.3g})"
     skipped = report.not_checked_text()
     if skipped:
         summary += "; not checked: " + "; ".join(skipped)

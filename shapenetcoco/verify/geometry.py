@@ -3,17 +3,18 @@ the DLT recovers each camera, and the union of the views' points matches the mes
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from .. import cameras, contract, dlt, geometry
+from .. import cameras, dlt, geometry
+from .mesh import InstanceMesh, find_mesh, mesh_candidates, surface_distance  # noqa: F401 (find_mesh: API)
 from .report import Tolerances, record_skip
+
+DLT = "camera DLT"  # the skip's name in the summary line
 
 
 def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict) -> None:
     rng = np.random.default_rng(0)
-    worst_rep, worst_depth, dlt_rms, centre_err, cross = 0.0, 0.0, [], [], []
+    worst_rep, worst_depth, dlt_rms, centre_err, cross, dlt_skipped = 0.0, 0.0, [], [], [], []
     for v in views:
         mask = v["mask"]
         if not mask.any():
@@ -34,17 +35,28 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
                 problem(v["exr"], "geometry", f"layer 0{layer} depth disagrees with the NOCS points seen by "
                         f"the camera of {v['pose']} (p99 {dp99:.3g} diagonals)")
         points = geometry.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
-        if len(points) >= 12:
+        reason = dlt_degenerate(points, v["diag"], tol)
+        if reason is None:
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
-            P = dlt.dlt(pixels[pick], points[pick])
-            rms = dlt.reprojection_rms(P, pixels[pick], points[pick])
-            _, _, _, c = dlt.decompose(P)
-            true_c = cameras.invert_rigid(v["w2c"])[:3, 3]
-            dlt_rms.append(rms)
-            centre_err.append(float(np.linalg.norm(c - true_c) / v["diag"]))
-            if rms > tol.dlt_rms_px:
-                problem(v["exr"], "geometry", f"DLT from the NOCS map does not recover the camera "
-                        f"(reprojection RMS {rms:.3g} px)")
+            try:
+                with np.errstate(all="ignore"):
+                    P = dlt.dlt(pixels[pick], points[pick])
+                    rms = dlt.reprojection_rms(P, pixels[pick], points[pick])
+                    _, _, _, c = dlt.decompose(P)
+                if not (np.isfinite(rms) and np.isfinite(c).all()):
+                    raise np.linalg.LinAlgError("no finite solution")
+            except (np.linalg.LinAlgError, ValueError):
+                reason = "no unique DLT solution in a view"
+        if reason is not None:
+            dlt_skipped.append(v["index"])
+            record_skip(stats, DLT, reason)
+            continue
+        true_c = cameras.invert_rigid(v["w2c"])[:3, 3]
+        dlt_rms.append(rms)
+        centre_err.append(float(np.linalg.norm(c - true_c) / v["diag"]))
+        if rms > tol.dlt_rms_px:
+            problem(v["exr"], "geometry", f"DLT from the NOCS map does not recover the camera "
+                    f"(reprojection RMS {rms:.3g} px)")
     for v in views:
         if not v["mask"].any():
             continue
@@ -65,6 +77,29 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
                   "dlt_rms_px_max": max(dlt_rms, default=None),
                   "dlt_centre_error_diagonals_max": max(centre_err, default=None),
                   "cross_view_disagreement_max": max(cross, default=None)})
+    if dlt_skipped:
+        stats["dlt_skipped_views"] = dlt_skipped
+
+
+def dlt_degenerate(points: np.ndarray, diagonal: float, tol: Tolerances) -> str | None:
+    """Why the DLT cannot recover a camera from these (n, 3) first-hit points, or None.
+
+    The DLT determines the 3x4 projection only from points that span 3D: with coplanar
+    points its linear system has a 4-dimensional null space and the solver returns any
+    member of it (reprojection RMS of 5e4 px, or a singular K). Points count as coplanar
+    when the smallest singular value of the centred points (in diagonals) is below
+    ``tol.dlt_planarity`` times the largest (docs/accuracy.md, "Verify tolerances").
+    """
+    if len(points) < tol.dlt_min_points:
+        return f"fewer than {tol.dlt_min_points} points in a view"
+    centred = (points - points.mean(axis=0)) / diagonal
+    try:
+        s = np.linalg.svd(centred, compute_uv=False)
+    except np.linalg.LinAlgError:
+        return "no unique DLT solution in a view"
+    if not np.isfinite(s).all() or s[0] <= 0 or s[2] < tol.dlt_planarity * s[0]:
+        return "nearly coplanar points in a view"
+    return None
 
 
 def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: dict,
@@ -107,103 +142,51 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
 CHAMFER = "Chamfer to the mesh"  # the skip's name in the summary line
 
 
-def find_mesh(out: Path, record: dict, mesh_root: str | Path | None) -> tuple[Path | None, str]:
-    """The mesh an instance was rendered from, or None and why it was not found.
+def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats, mesh_root,
+                       mesh: InstanceMesh | None = None) -> None:
+    """The union of both layers over the views against the mesh surface.
 
-    Meshes the dataset carries (procedural) lie in ``OUT/sources/<key>/``. An input mesh is
-    looked up below ``mesh_root`` (``--meshes``, see :func:`mesh_candidates`), then at the
-    recorded path; without ``mesh_root``, at the recorded path only.
-    """
-    source = record.get("source")
-    if isinstance(source, dict) and "path" in source:  # ShapeNet: {"kind", "path", "root", "version"}
-        source = source["path"]
-    if isinstance(source, dict):
-        path = out / contract.source_rel(contract.record_key(record)) / "model.obj"
-        return (path, "") if path.is_file() else (None, "the mesh the dataset carries is missing")
-    if not isinstance(source, str) or not source:
-        return None, "no source mesh recorded"
-    recorded = Path(source)
-    if mesh_root is not None:
-        found = next(mesh_candidates(Path(mesh_root), record, recorded), None)
-        if found is not None:
-            return found, ""
-    if recorded.is_file():
-        return recorded, ""
-    return None, f"mesh not found in {mesh_root}" if mesh_root is not None else "mesh not found: pass --meshes DIR"
-
-
-def mesh_candidates(mesh_root: Path, record: dict, recorded: Path):
-    """Mesh files below ``mesh_root`` for an instance, laid out the way generate reads them, in order:
-    ``<synset>/<model_id>/model.obj``, ``<synset>/<model_id>/models/model_normalized.obj``
-    (ShapeNet v1/v2), ``<model_id>/model.obj``, the mesh file in ``<model_id>/`` (the one with
-    the recorded file name, else the only one), ``<model_id>.<ext>``, then the recorded path's
-    trailing parts below ``mesh_root`` (longest first; the file name alone last). Only files
-    that resolve inside ``mesh_root`` are given (no ``..``, no symlink out of it)."""
-    from ..sources.meshfolder import MESH_SUFFIXES
-
-    root = mesh_root.resolve()
-
-    def inside(*parts: str) -> Path | None:
-        try:
-            path = root.joinpath(*parts).resolve()
-            return path if path.is_relative_to(root) and path.is_file() else None
-        except (OSError, RuntimeError, ValueError):
-            return None
-
-    synset, model_id = str(record.get("synset") or ""), str(record.get("model_id") or "")
-    tries: list = []
-    if synset and model_id:
-        tries += [(synset, model_id, "model.obj"), (synset, model_id, "models", "model_normalized.obj")]
-    if model_id:
-        tries += [(model_id, "model.obj"), (model_id, recorded.name)]
-    for parts in tries:
-        if (found := inside(*parts)) is not None:
-            yield found
-    if model_id:
-        try:
-            d = (root / model_id).resolve()
-            names = sorted(p.name for p in d.iterdir()) if d.is_relative_to(root) and d.is_dir() else []
-        except OSError:
-            names = []
-        meshes = [p for p in (inside(model_id, n) for n in names if Path(n).suffix.lower() in MESH_SUFFIXES)
-                  if p is not None]
-        if len(meshes) == 1:
-            yield meshes[0]
-        for suffix in sorted(MESH_SUFFIXES, key=lambda x: (x != recorded.suffix.lower(), x)):
-            if (found := inside(model_id + suffix)) is not None:
-                yield found
-    tail = [p for p in recorded.parts if p != recorded.anchor]
-    for n in range(len(tail), 0, -1):
-        if (found := inside(*tail[-n:])) is not None:
-            yield found
-
-
-def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats, mesh_root) -> None:
-    """Chamfer x100 between the union of both layers over the views and the mesh surface.
-
-    Where the mesh is not found, ``chamfer_x100`` is None and the skip is recorded
-    (``stats["skipped"]``) with where it was looked for."""
+    Judged: ``chamfer_to_mesh_x100``, the one-way Chamfer x100 from the union to the mesh
+    surface (mean squared distance of the points to the surface, in diagonals, x100): maps
+    that come from this mesh lie on it up to float precision, whatever the number of views
+    and the image size. Reported, not judged: ``chamfer_x100``, the paper's two-way Chamfer
+    against 8000 surface samples; its mesh-to-union half measures how much of the mesh the
+    views saw, which few or small views leave large on clean data (docs/accuracy.md,
+    "Verify tolerances"). Where the mesh is not found, both are None and the skip is
+    recorded (``stats["skipped"]``) with where it was looked for."""
     import trimesh
 
     from ..chamfer import chamfer, prune
 
-    mesh_path, reason = find_mesh(Path(out), record, mesh_root)
-    if mesh_path is None:
-        stats["chamfer_x100"] = None
-        record_skip(stats, CHAMFER, reason)
-        return
-    stats["mesh"] = str(mesh_path)
-    try:
-        mesh = trimesh.load(str(mesh_path), force="mesh", process=False, skip_materials=True)
-        surface, _ = trimesh.sample.sample_surface(mesh, 8000, seed=0)
-    except Exception as exc:
-        problem(str(mesh_path), "geometry", f"cannot sample the mesh ({type(exc).__name__}: {exc})")
+    mesh = mesh if mesh is not None else InstanceMesh(out, record, mesh_root)
+    loaded = mesh.get()
+    if mesh.path is not None:
+        stats["mesh"] = str(mesh.path)
+    if loaded is None and not mesh.load_error:
+        stats["chamfer_x100"] = stats["chamfer_to_mesh_x100"] = None
+        record_skip(stats, CHAMFER, mesh.reason)
         return
     union = np.concatenate([v["nocs"][layer][v["mask"]] for v in views for layer in (0, 1)])
-    centre, diag = views[0]["centre"], views[0]["diag"]
-    truth = (np.asarray(surface) - centre) / diag + 0.5
-    d = 100 * chamfer(prune(union, 8000, 0), truth)
-    stats["chamfer_x100"] = d
-    if d > tol.chamfer_x100:
+    if not len(union):
+        stats["chamfer_x100"] = stats["chamfer_to_mesh_x100"] = None
+        record_skip(stats, CHAMFER, "no object pixel in any view")
+        return
+    try:
+        if loaded is None:
+            raise ValueError(mesh.load_error)
+        surface, _ = trimesh.sample.sample_surface(loaded, 8000, seed=0)
+        centre, diag = views[0]["centre"], views[0]["diag"]
+        points = prune(union, 8000, 0)
+        truth = (np.asarray(surface) - centre) / diag + 0.5
+        two_way = 100 * chamfer(points, truth)
+        dist = surface_distance(loaded, geometry.nocs_to_world(points, centre, diag)) / diag
+    except Exception as exc:
+        problem(str(mesh.path), "geometry", f"cannot sample the mesh ({type(exc).__name__}: {exc})")
+        return
+    one_way = float(100 * np.mean(dist ** 2))
+    stats.update({"chamfer_x100": two_way, "chamfer_to_mesh_x100": one_way,
+                  "mesh_distance_max_diagonals": float(dist.max())})
+    if one_way > tol.chamfer_to_mesh_x100:
         problem(rel, "geometry", f"union of the views' points is far from the mesh surface "
-                f"(Chamfer x100 {d:.3g} > {tol.chamfer_x100})")
+                f"(one-way Chamfer x100 {one_way:.3g} > {tol.chamfer_to_mesh_x100}; "
+                f"farthest point {dist.max():.3g} diagonals)")

@@ -1,8 +1,17 @@
-"""Per-instance checks: files against the manifest, then each view's content and camera."""
+"""Per-instance checks: files against the manifest, then each view's content and camera.
+
+Every path taken from the manifest is data: its keys, and the split, synset and model id that
+name the instance folder, are resolved with ``contract.inside`` (no ``..``, no absolute path, no
+symlink out of OUT) and only regular files are opened, so a hand-edited manifest can neither
+make verify read outside the dataset nor block it on a device or a FIFO. Anything unexpected
+while checking one instance becomes one problem line of that instance, never a traceback.
+"""
 
 from __future__ import annotations
 
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +22,11 @@ from ..composite import nocs_png, to_uint8
 from ..io import manifest as mf
 from ..io.exr import ExrError, read_channels
 from .geometry import check_against_mesh, check_geometry
+from .mesh import InstanceMesh, edge_footprint
 from .report import InstanceResult, Problem, Tolerances
+
+PHOTO = "Color_00 against the background photo"  # skip names in the summary line
+THIN = "Color_00 next to geometry thinner than a pixel"
 
 
 def load_png(path: Path) -> np.ndarray:
@@ -24,54 +37,117 @@ def load_png(path: Path) -> np.ndarray:
         return np.asarray(im.convert("RGB"))
 
 
+def is_regular(path: Path) -> bool:
+    """A regular file itself (a symlink, even to one, does not count; nothing is opened)."""
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except (OSError, ValueError):
+        return False
+
+
 def check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Tolerances,
                    mesh_root: str | None) -> InstanceResult:
-    key = contract.record_key(record)
+    try:
+        key = contract.record_key(record)
+    except Exception:
+        key = repr(record)[:80]
     result = InstanceResult(key)
+    stage = {"check": "structure", "path": key}
+    try:
+        _check_instance(Path(out), record, meta, quick, tol, mesh_root, result, stage)
+    except Exception as exc:  # a bug or an input no check foresaw: one line, the other instances go on
+        result.problems.append(Problem(stage["path"], stage["check"], f"verify stopped on an unexpected "
+                                       f"error ({type(exc).__name__}: {exc}); the rest of this instance is "
+                                       "not checked"))
+    return result
+
+
+def _check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Tolerances, mesh_root, result,
+                    stage: dict) -> None:
+    key = result.key
     rel = Path(contract.instance_rel(record["split"], key))
-    folder = out / rel
+    stage["path"] = str(rel)
 
     def problem(path, check, message):
         result.problems.append(Problem(str(path), check, message))
 
-    if not folder.is_dir():
+    try:
+        folder = contract.inside(out, str(rel))
+    except contract.UnsafePath as exc:
+        problem(rel, "structure", f"the manifest names an instance folder outside the dataset ({exc}); not read")
+        return
+    try:
+        mode = os.lstat(folder).st_mode
+    except FileNotFoundError:
         problem(rel, "structure", "instance folder listed in the manifest is missing")
-        return result
+        return
+    if not stat.S_ISDIR(mode):
+        problem(rel, "structure", "is not a folder (a file or a symlink where the instance folder belongs)")
+        return
     expected = {name for i in range(record["views"]) for name in contract.view_files(i)}
     present = {p.name for p in folder.iterdir()}
+    regular = {name for name in present if is_regular(folder / name)}
     for name in sorted(expected - present):
         problem(rel / name, "structure", "missing file")
     for name in sorted(present - expected):
         problem(rel / name, "structure", "stray file (not part of the data contract)")
-    for relpath, info in sorted(record["files"].items()):
-        path = out / relpath
-        if not path.exists():
-            if Path(relpath).name not in expected:
+    for name in sorted((expected & present) - regular):
+        problem(rel / name, "structure", "not a regular file (a symlink, FIFO, device or folder); not read")
+    files = record["files"]
+    for relpath in sorted(files, key=str):
+        info = files[relpath]
+        try:
+            path = contract.inside(out, relpath)
+        except contract.UnsafePath as exc:
+            problem(relpath, "structure", f"manifest key is not a path inside the dataset ({exc}); not read")
+            continue
+        in_folder = path.parent == folder and path.name in expected
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            if not in_folder:
                 problem(relpath, "structure", "missing file")
             continue
-        size = path.stat().st_size
-        if size != info["bytes"]:
-            problem(relpath, "structure", f"size {size} bytes, manifest says {info['bytes']} (truncated or changed)")
+        except OSError as exc:
+            problem(relpath, "structure", f"cannot be read ({exc})")
+            continue
+        if not stat.S_ISREG(st.st_mode):
+            if not in_folder:
+                problem(relpath, "structure", "not a regular file (a symlink, FIFO, device or folder); not read")
+            continue
+        if not (isinstance(info, dict) and isinstance(info.get("bytes"), int) and isinstance(info.get("sha256"), str)):
+            problem(relpath, "structure", f"manifest entry {info!r} is not {{\"sha256\": ..., \"bytes\": ...}}")
+        elif st.st_size != info["bytes"]:
+            problem(relpath, "structure", f"size {st.st_size} bytes, manifest says {info['bytes']} (truncated or changed)")
         elif mf.sha256_file(path) != info["sha256"]:
             problem(relpath, "structure", "sha256 differs from the manifest (file changed)")
-    intr = meta.get("intrinsics", {}) if meta else {}
+    intr = meta.get("intrinsics", {}) if isinstance(meta, dict) else {}
+    intr = intr if isinstance(intr, dict) else {}
+    mesh = InstanceMesh(out, record, mesh_root)
     views = []
+    stage["check"] = "content"
     for index in range(record["views"]):
-        view = check_view(out, folder, rel, index, record, intr, tol, problem, result.skip)
+        if not all(name in regular for name in contract.view_files(index)):
+            continue
+        stage["path"] = str(rel / contract.frame_name(index, "*"))
+        view = check_view(out, folder, rel, index, record, intr, tol, problem, result.skip, mesh=mesh)
         if view is not None:
             views.append(view)
     if quick or not views:
-        return result
+        return
+    stage.update(check="geometry", path=str(rel))
     check_geometry(views, rel, tol, problem, result.stats)
-    check_against_mesh(out, record, views, rel, tol, problem, result.stats, mesh_root)
-    return result
+    check_against_mesh(out, record, views, rel, tol, problem, result.stats, mesh_root, mesh=mesh)
 
 
 def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
-               skip=lambda check, reason: None) -> dict | None:
-    """Content and camera checks of one view; returns its maps for the geometry checks."""
+               skip=lambda check, reason: None, mesh: InstanceMesh | None = None) -> dict | None:
+    """Content and camera checks of one view; returns its maps for the geometry checks.
+
+    ``mesh``: the instance's mesh, used where Color_00 differs from the background beyond
+    the mask's reach (:func:`check_color`)."""
     paths = {f: contract.frame_path(folder, index, f) for f in contract.VIEW_FILES}
-    if not all(p.exists() for p in paths.values()):
+    if not all(is_regular(p) for p in paths.values()):
         return None
     try:
         ch = read_channels(paths[contract.LAYERS])
@@ -81,6 +157,10 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
     missing = [c for c in contract.EXR_CHANNELS if c not in ch]
     if missing:
         problem(rel / paths[contract.LAYERS].name, "content", f"missing channels {', '.join(missing)} (truncated, or not a shapenetcoco EXR)")
+        return None
+    shapes = {ch[c].shape for c in contract.EXR_CHANNELS}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 2 or 0 in next(iter(shapes)):
+        problem(rel / paths[contract.LAYERS].name, "content", f"channels of different or empty sizes {sorted(shapes)}")
         return None
     pngs = {}
     for name in contract.PNG_FILES:
@@ -94,6 +174,11 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
         w2c = np.array(camera["world_to_camera"], dtype=np.float64)
         c2w = np.array(camera["camera_to_world"], dtype=np.float64)
         centre, diag = np.array(camera["nocs"]["centre"], dtype=np.float64), float(camera["nocs"]["diagonal"])
+        if K.shape != (3, 3) or w2c.shape != (4, 4) or c2w.shape != (4, 4) or centre.shape != (3,):
+            raise ValueError(f"K, world_to_camera, camera_to_world or nocs.centre has the wrong shape")
+        if not (np.isfinite(K).all() and np.isfinite(w2c).all() and np.isfinite(c2w).all()
+                and np.isfinite(centre).all() and np.isfinite(diag) and diag > 0 and K[0, 0] > 0 and K[1, 1] > 0):
+            raise ValueError("non-finite values, a diagonal <= 0 or a focal length <= 0")
     except Exception as exc:
         problem(rel / paths[contract.CAMERA].name, "camera", f"unreadable camera ({type(exc).__name__}: {exc})")
         return None
@@ -145,7 +230,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
     for name, depth in (("depth_00", d0), ("depth_01", d1)):
         if (depth[mask] <= 0).any() or (depth[~mask] != 0).any():
             bad(f"{name} is not positive exactly inside mask_00")
-    if (d1[mask] < d0[mask] - 1e-5 * diag).any():
+    if (d1[mask] < d0[mask] - tol.depth_order * diag).any():
         bad("depth_01 is smaller than depth_00 (the last hit lies in front of the first)")
     if (hits[mask] < 1).any() or (hits[~mask] != 0).any() or (np.rint(hits) != hits).any():
         bad("hits is not a count >= 1 inside mask_00 and 0 outside")
@@ -164,7 +249,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
             fail(f"differs from {paths[contract.LAYERS].name}'s peel_01 quantised",
                  rel / paths[contract.COLOR_01].name)
     check_color(pngs.get(contract.COLOR_00), mask, camera, out, record, rel / paths[contract.COLOR_00].name, fail,
-                skip)
+                skip, tol=tol, mesh=mesh, K=K, w2c=w2c)
     # camera
     cam_name = rel / paths[contract.CAMERA].name
     if intr and not np.allclose(K, intr.get("K", K), rtol=0, atol=1e-9):
@@ -195,17 +280,32 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
             "nocs": (nocs0, nocs1), "depth": (d0, d1), "exr": exr_name, "pose": cam_name.name}
 
 
-def check_color(color, mask, camera, out, record, name, bad, skip=lambda check, reason: None) -> None:
-    """Away from the object (3 px), Color_00 is the background: white, or the recorded photo."""
+def check_color(color, mask, camera, out, record, name, bad, skip=lambda check, reason: None,
+                tol: Tolerances = Tolerances(), mesh: InstanceMesh | None = None, K=None, w2c=None) -> None:
+    """Color_00 is the recorded background (white, or the photo) wherever no geometry reaches.
+
+    The antialiased RGB sees any geometry within the pixel filter's reach of a pixel centre
+    (Blackman-Harris, 1.5 px wide: ``verify/mesh.py``), and the denoiser carries some of it a
+    pixel further; the mask samples each pixel centre only. So Color_00 may differ from the
+    background near the mask, and also along geometry thinner than a pixel that no pixel
+    centre hits (an edge-on wing, a thin chair leg at a small size). First the pixels more
+    than ``tol.background_halo_px`` (filter footprint and denoiser) from the mask are
+    judged; where more than ``tol.background_fraction`` of them differ by more than
+    ``tol.background_levels``, the same is judged beyond ``tol.background_denoise_px``
+    of every pixel whose footprint the mask or a projected mesh edge reaches
+    (:func:`edge_footprint`). Without the mesh only gross differences (over
+    ``tol.background_gross_fraction``) fail; smaller ones are named as not checked.
+    docs/accuracy.md, "Verify tolerances", has the measurements.
+    """
     if color is None:
         return
     from scipy import ndimage
 
-    far = ~ndimage.binary_dilation(mask, iterations=3)
+    far = ~ndimage.binary_dilation(mask, iterations=tol.background_halo_px)
     if not far.any():
         return
     spec = camera.get("background")
-    if spec is None or spec.get("kind") == "white":
+    if spec is None or (isinstance(spec, dict) and spec.get("kind") == "white"):
         expect = np.full_like(color, contract.WHITE)
     else:
         try:
@@ -217,9 +317,23 @@ def check_color(color, mask, camera, out, record, name, bad, skip=lambda check, 
             image = open_source(desc).load(spec, color.shape[1], color.shape[0])
             expect = np.round(linear_to_srgb(image) * 255).astype(np.uint8)
         except Exception:
-            return skip("Color_00 against the background photo", "photo source not at hand")
-    diff = np.abs(color.astype(int) - expect.astype(int)).max(-1)[far]
-    if (diff > 2).mean() > 0.001:
-        bad(f"differs from the recorded background away from the object on {100 * (diff > 2).mean():.1f} % "
-            "of those pixels (mask_00 disagrees with the object in Color_00, the image was altered, or "
-            "the Camera.json with the background record belongs to another view)", name)
+            return skip(PHOTO, "photo source not at hand")
+    differs = np.abs(color.astype(int) - expect.astype(int)).max(-1) > tol.background_levels
+    fraction = differs[far].mean()
+    if fraction <= tol.background_fraction:
+        return
+    loaded = mesh.get() if mesh is not None and K is not None and w2c is not None else None
+    if loaded is not None:
+        # the footprint of every edge (the filter's reach included) and of the mask, plus the denoiser's
+        reach = ndimage.binary_dilation(mask, structure=np.ones((3, 3), dtype=bool))
+        reach |= edge_footprint(loaded.vertices, mesh.edges(), K, w2c, mask.shape)
+        far = ~ndimage.binary_dilation(reach, iterations=tol.background_denoise_px)
+        fraction = differs[far].mean() if far.any() else 0.0
+        if fraction <= tol.background_fraction:
+            return
+    elif fraction <= tol.background_gross_fraction:
+        return skip(THIN, mesh.reason if mesh is not None and mesh.reason else "mesh not at hand")
+    where = "where no geometry of the mesh reaches" if loaded is not None else "away from the object"
+    bad(f"differs from the recorded background {where} on {100 * fraction:.1f} % of those pixels "
+        "(mask_00 disagrees with the object in Color_00, the image was altered, or the Camera.json with the "
+        "background record belongs to another view)", name)

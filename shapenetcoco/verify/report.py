@@ -27,11 +27,20 @@ class Tolerances:
     reprojection_px_p99: float = 0.25  # NOCS point projected back onto its own pixel
     reprojection_px_max: float = 1.0
     depth_rel_p99: float = 1e-3       # |z - depth| / diagonal
+    depth_order: float = 1e-3         # depth_01 may lie this far (diagonals) in front of depth_00 (grazing hits)
     cross_view_fraction: float = 0.15  # points another view should see but does not agree with
     cross_view_depth: float = 0.01    # ... by more than this fraction of the diagonal
     cross_view_smooth: float = 0.05   # judged only where the 5x5 depth range is below this (diagonals)
     dlt_rms_px: float = 0.5           # DLT reprojection RMS
-    chamfer_x100: float = 0.3         # union of the views' points vs the mesh surface
+    dlt_min_points: int = 12          # fewer first-hit points in a view: the DLT is not judged
+    dlt_planarity: float = 1e-2       # smallest / largest singular value of the centred points below
+    #                                   this: (nearly) coplanar, the camera is not determined, not judged
+    chamfer_to_mesh_x100: float = 0.01  # one-way Chamfer x100: the union's points to the mesh surface
+    background_levels: int = 2        # Color_00 vs the recorded background, in 8-bit levels
+    background_fraction: float = 0.001  # ... of the pixels no geometry can reach
+    background_halo_px: int = 3       # reach of Color_00 beyond the mask: the filter footprint (1) + denoiser (2)
+    background_denoise_px: int = 2    # reach of Color_00 beyond the pixels a mesh edge's footprint touches
+    background_gross_fraction: float = 0.25  # without the mesh: the fraction no thin geometry explains
 
 
 @dataclass

@@ -1,44 +1,109 @@
-"""Structure checks: dataset.json, manifest, splits and folders agree."""
+"""Structure checks: dataset.json, manifest, splits and folders agree.
+
+The manifest is data: a line whose split, synset, model id, view count or file list could
+lead verify out of the dataset or make it loop is one problem line and is not checked
+further (``UNSAFE`` marks it), and the files verify reads here (dataset.json, the
+manifest, the split lists, the lock) must be regular files, so none can block it.
+"""
 
 from __future__ import annotations
 
 import fcntl
 import json
+import os
+import stat
 from pathlib import Path
 
 from .. import contract
 from .report import Report
 
+UNSAFE = "_verify_unsafe"  # set on a manifest record that names paths outside the dataset
+MAX_VIEWS = 100_000        # a view count above this is not a view count
+
+
+def read_regular(path: Path) -> bytes:
+    """The bytes of ``path`` if it is a regular file (not a FIFO, device or folder, which could
+    block or never end); FileNotFoundError if it is missing, OSError otherwise."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO opens without waiting for a writer
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(f"{path.name} is not a regular file")
+        chunks = []
+        while block := os.read(fd, 1 << 20):
+            chunks.append(block)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
+
+
+def record_problem(record: dict) -> str | None:
+    """Why a manifest record cannot be checked safely, or None: split one of
+    ``contract.SPLITS``, synset and model id each one plain path part, views a count,
+    files an object."""
+    split, synset, model_id = record.get("split"), record.get("synset"), record.get("model_id")
+    if split not in contract.SPLITS:
+        return f"split {split!r} is not one of {', '.join(contract.SPLITS)}"
+    for name, value in (("synset", synset), ("model_id", model_id)):
+        if not isinstance(value, str) or not value or "/" in value or value in (".", "..") or "\x00" in value \
+                or "\\" in value:
+            return f"{name} {value!r} is not a plain folder name"
+    views = record.get("views")
+    if not isinstance(views, int) or isinstance(views, bool) or not 1 <= views <= MAX_VIEWS:
+        return f"views {views!r} is not a view count (1 to {MAX_VIEWS})"
+    if not isinstance(record.get("files"), dict):
+        return "files is not an object of path: {sha256, bytes}"
+    return None
+
 
 def read_dataset(out: Path, report: Report) -> tuple[dict | None, list[dict]]:
-    """dataset.json and the manifest records (problems recorded, never raised)."""
+    """dataset.json and the manifest records (problems recorded, never raised).
+
+    A record that fails :func:`record_problem` or whose instance folder is not inside OUT
+    is kept (so splits and counts still agree) but marked ``UNSAFE``, with one problem line."""
     meta = None
     try:
-        meta = json.loads((out / contract.DATASET_JSON).read_text())
-        if meta.get("format") != contract.FORMAT:
+        meta = json.loads(read_regular(out / contract.DATASET_JSON))
+        if not isinstance(meta, dict):
+            report.add("dataset.json", "structure", "is not a JSON object")
+            meta = None
+        elif meta.get("format") != contract.FORMAT:
             report.add("dataset.json", "structure", f"unknown format {meta.get('format')!r}")
     except FileNotFoundError:
         report.add("dataset.json", "structure", "missing")
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:
         report.add("dataset.json", "structure", f"does not parse: {exc}")
     records, seen = [], {}
     path = out / contract.MANIFEST
-    if not path.exists():
+    try:
+        raw_manifest = read_regular(path)
+    except FileNotFoundError:
         report.add("manifest.jsonl", "structure", "missing")
         return meta, records
-    for n, raw in enumerate(path.read_bytes().split(b"\n"), 1):
+    except OSError as exc:
+        report.add("manifest.jsonl", "structure", f"cannot be read: {exc}")
+        return meta, records
+    for n, raw in enumerate(raw_manifest.split(b"\n"), 1):
         if not raw.strip():
             continue
         try:
             record = json.loads(raw)
             key = contract.record_key(record)
             record["split"], record["files"], record["views"]
-        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        except (ValueError, KeyError, TypeError) as exc:
             report.add(f"manifest.jsonl:{n}", "structure", f"unreadable line ({exc})")
             continue
         if key in seen:
             report.add(f"manifest.jsonl:{n}", "structure", f"{key} listed twice (first on line {seen[key]})")
             continue
+        why = record_problem(record)
+        if why is None:
+            try:
+                contract.inside(out, str(contract.instance_rel(record["split"], key)))
+            except contract.UnsafePath as exc:
+                why = f"its instance folder is not inside the dataset ({exc})"
+        if why is not None:
+            report.add(f"manifest.jsonl:{n}", "structure", f"{key!r}: {why}; not checked")
+            record[UNSAFE] = True
         seen[key] = n
         records.append(record)
     return meta, records
@@ -52,7 +117,12 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
         if not path.exists():
             report.add(f"splits/{split}.txt", "structure", "missing")
             continue
-        for line in path.read_text().split():
+        try:
+            text = read_regular(path).decode("utf-8", errors="replace")
+        except OSError as exc:
+            report.add(f"splits/{split}.txt", "structure", f"cannot be read: {exc}")
+            continue
+        for line in text.split():
             members.setdefault(line, []).append(split)
     for key, splits in members.items():
         if len(splits) > 1:
@@ -62,11 +132,12 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
     for key, record in listed.items():
         if key not in members:
             report.add("splits/", "structure", f"{key} is in no split file")
-        elif record["split"] not in members[key]:
+        elif str(record["split"]) not in members[key]:
             report.add(f"splits/{members[key][0]}.txt", "structure",
                        f"{key} is in split {members[key][0]} but the manifest says {record['split']}")
     check_folders(out, listed, report)
-    if meta is not None and meta.get("counts", {}).get("instances") not in (None, len(records)):
+    counts = meta.get("counts") if meta is not None else None
+    if isinstance(counts, dict) and counts.get("instances") not in (None, len(records)):
         report.add("dataset.json", "structure",
                    f"counts.instances is {meta['counts']['instances']} but the manifest lists {len(records)}")
 
@@ -117,7 +188,10 @@ def check_folders(out: Path, listed: dict[str, dict], report: Report) -> None:
 def generation_in_progress(out: Path) -> str | None:
     """The holder of OUT/.lock when a generate run is writing OUT, else None."""
     lock = out / contract.LOCK
-    if not lock.exists():
+    try:
+        if not stat.S_ISREG(os.lstat(lock).st_mode):
+            return None  # not a lock generate made (a FIFO could block the open below)
+    except OSError:
         return None
     with open(lock, "a+") as f:
         try:

@@ -1,0 +1,256 @@
+"""PLY, GLB/GLTF, OFF and STL read with trimesh into a canonical mesh (``objcanon.Canon``).
+
+trimesh reads the geometry (``process=False``: vertices and faces as stored; a scene's
+node transforms applied), texture coordinates and the normals a file stores. It never
+reads a texture and never opens a file on its own: every file it asks for (a GLTF's
+``.bin`` buffers) goes through :class:`SafeResolver` (inside the model folder, regular,
+size-limited), and the textures are read here and checked by ``textures.TextureStage``
+like an MTL's:
+
+- GLB/GLTF: before trimesh sees the JSON, its images and textures are removed and each
+  material is replaced by a tagged one carrying only its base colour factor. Per glTF
+  material the base colour image (``baseColorTexture``, or the ``EXT_texture_webp``
+  source) is checked and becomes ``map_Kd``; the base colour factor becomes ``Kd`` (and
+  ``d`` for ``alphaMode`` BLEND), roughness ``Ns`` as trimesh's OBJ export converts it.
+  Other glTF maps are not used (as before).
+- PLY: the ``TextureFile`` named in the header (checked like an MTL map) becomes the
+  ``map_Kd`` of one material; Ka/Kd/Ks 0.4 and Ns 1, as trimesh's OBJ export writes it.
+- Vertex and face colours are not carried (Blender's OBJ import would not shade with
+  them either).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import struct
+from pathlib import Path
+from urllib.parse import unquote
+
+import numpy as np
+import trimesh
+from trimesh.resolvers import Resolver
+
+from .objcanon import Canon, CanonMaterial
+from .textures import Rejected, TextureStage, read_contained
+
+MAX_MESH_BYTES = 2 << 30
+_TAG = "__shapenetcoco_material_"
+_GLB_MAGIC, _JSON_CHUNK = 0x46546C67, 0x4E4F534A
+_SIMPLE = {"Ka": (0.4, 0.4, 0.4), "Ks": (0.4, 0.4, 0.4)}
+
+
+class SafeResolver(Resolver):
+    """Files a mesh refers to, relative to its folder, under ``textures.open_contained``'s rules."""
+
+    def __init__(self, base: str | Path, root: str):
+        self.base, self.root = str(base), root
+
+    def get(self, key: str) -> bytes:
+        text = unquote(str(key))
+        if not text or "\0" in text or os.path.isabs(text) or "://" in text:
+            raise Rejected(f"file {key!r} is not a relative path inside the model folder")
+        try:
+            return read_contained(os.path.normpath(os.path.join(self.base, text)), self.root, MAX_MESH_BYTES)
+        except Rejected as exc:
+            raise Rejected(f"file {key!r} {exc}") from None
+
+    def write(self, name: str, data) -> None:
+        raise Rejected("a mesh may not write files")
+
+    def namespaced(self, namespace: str) -> SafeResolver:
+        return SafeResolver(os.path.join(self.base, namespace), self.root)
+
+    def keys(self):
+        return iter(())
+
+
+def _number_list(value, count: int, default: list[float]) -> list[float]:
+    try:
+        values = [float(v) for v in value][:count]
+    except (TypeError, ValueError):
+        return default
+    return values if len(values) == count and all(abs(v) < 3e38 for v in values) else default
+
+
+class _Gltf:
+    """The JSON of a GLB/GLTF and access to its buffers and images."""
+
+    def __init__(self, data: bytes, suffix: str, resolver: SafeResolver):
+        self.resolver = resolver
+        self.bin = b""
+        self.rest = b""
+        if suffix == ".glb":
+            magic, _, _, length, kind = struct.unpack_from("<5I", data, 0)
+            if magic != _GLB_MAGIC or kind != _JSON_CHUNK:
+                raise ValueError("not a GLB file (bad header)")
+            self.header = json.loads(data[20:20 + length])
+            self.rest = data[20 + length:]
+            if len(self.rest) >= 8:
+                size = struct.unpack_from("<I", self.rest, 0)[0]
+                self.bin = self.rest[8:8 + size]
+        else:
+            self.header = json.loads(data)
+        if not isinstance(self.header, dict):
+            raise ValueError("the glTF JSON is not an object")
+        self._buffers: dict[int, bytes] = {}
+
+    def _list(self, key: str) -> list:
+        value = self.header.get(key, [])
+        return value if isinstance(value, list) else []
+
+    def buffer(self, index: int) -> bytes:
+        if index not in self._buffers:
+            entry = self._list("buffers")[index]
+            uri = entry.get("uri")
+            self._buffers[index] = self.bin if uri is None else self.uri_bytes(uri)
+        return self._buffers[index]
+
+    def uri_bytes(self, uri: str) -> bytes:
+        if uri.startswith("data:"):
+            return base64.b64decode(uri.split("base64,", 1)[1]) if "base64," in uri else b""
+        return self.resolver.get(uri)
+
+    def image(self, index: int) -> tuple[str, bytes]:
+        """(label, bytes) of image ``index``; Rejected where it cannot be read."""
+        img = self._list("images")[index]
+        uri = str(img.get("uri", ""))
+        label = str(img.get("name") or (uri if uri and not uri.startswith("data:") else f"image {index}"))
+        if "uri" in img:
+            return label, self.uri_bytes(uri)
+        view = self._list("bufferViews")[int(img["bufferView"])]
+        start = int(view.get("byteOffset", 0))
+        return label, self.buffer(int(view.get("buffer", 0)))[start:start + int(view["byteLength"])]
+
+    def base_colour_image(self, material: dict) -> int | None:
+        pbr = material.get("pbrMetallicRoughness") or {}
+        ref = pbr.get("baseColorTexture")
+        if not isinstance(ref, dict) or "index" not in ref:
+            return None
+        texture = self._list("textures")[int(ref["index"])]
+        source = ((texture.get("extensions") or {}).get("EXT_texture_webp") or {}).get("source")
+        source = texture.get("source") if source is None else source
+        return None if source is None else int(source)
+
+    def stripped(self, suffix: str) -> bytes:
+        """The file again with no images or textures and tagged materials (for trimesh)."""
+        header = {k: v for k, v in self.header.items() if k not in ("images", "textures", "samplers")}
+        header["materials"] = [
+            {"name": f"{_TAG}{i}", "pbrMetallicRoughness": {"baseColorFactor": _number_list(
+                ((m.get("pbrMetallicRoughness") or {}) if isinstance(m, dict) else {}).get("baseColorFactor",
+                                                                                         [1, 1, 1, 1]),
+                4, [1.0, 1.0, 1.0, 1.0])}}
+            for i, m in enumerate(self._list("materials"))]
+        text = json.dumps(header).encode()
+        if suffix != ".glb":
+            return text
+        text += b" " * (-len(text) % 4)
+        return struct.pack("<5I", _GLB_MAGIC, 2, 20 + len(text) + len(self.rest), len(text), _JSON_CHUNK) \
+            + text + self.rest
+
+
+def _gltf_materials(gltf: _Gltf, path: Path, stage: TextureStage) -> list[CanonMaterial]:
+    out = []
+    for i, material in enumerate(gltf._list("materials")):
+        material = material if isinstance(material, dict) else {}
+        pbr = material.get("pbrMetallicRoughness") or {}
+        factor = _number_list(pbr.get("baseColorFactor", [1, 1, 1, 1]), 4, [1.0, 1.0, 1.0, 1.0])
+        canon = CanonMaterial(values=dict(_SIMPLE, Kd=tuple(factor[:3])))
+        rough = _number_list([pbr.get("roughnessFactor", 1.0)], 1, [1.0])[0]
+        rough = float(np.clip(rough, (2.0 / 1002.0) ** 0.25, 1.0))
+        canon.values["Ns"] = (2.0 / rough ** 4 - 2.0,)
+        if material.get("alphaMode") == "BLEND" and factor[3] < 1:
+            canon.values["d"] = (max(0.0, factor[3]),)
+        where = f"material {material.get('name') or i!r} of {path.name}"
+        try:
+            image = gltf.base_colour_image(material)
+            if image is not None:
+                label, blob = gltf.image(image)
+                staged = stage.from_bytes(label, blob, where)
+                if staged:
+                    canon.maps["map_Kd"] = staged
+        except Rejected as exc:
+            stage.warn(f"texture of {where}: {exc}; dropped, the material keeps its plain colour: copy the "
+                       "image into the model folder")
+        except (AttributeError, LookupError, TypeError, ValueError) as exc:
+            stage.warn(f"texture of {where} is not readable ({type(exc).__name__}: {exc}); dropped, the "
+                       "material keeps its plain colour")
+        out.append(canon)
+    return out
+
+
+def _ply_texture(data: bytes, path: Path, stage: TextureStage) -> str | None:
+    head = data[:1 << 16].split(b"end_header", 1)[0]
+    for line in head.split(b"\n"):
+        index = line.lower().find(b"texturefile")
+        if index >= 0:
+            name = os.fsdecode(line[index + 11:].strip())
+            where = f"TextureFile of {path.name}"
+            if not name or "\0" in name or os.path.isabs(name):
+                stage.warn(f"texture {name!r} ({where}) is not a relative path inside the model folder; "
+                           "dropped, the mesh renders in the default grey")
+                return None
+            return stage.from_file(name, os.path.normpath(os.path.join(path.parent, name)), where)
+    return None
+
+
+def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
+    """The canonical mesh of a PLY, GLB/GLTF, OFF or STL file whose bytes are ``data``."""
+    suffix = path.suffix.lower()
+    resolver = SafeResolver(path.parent, stage.root)
+    materials: list[CanonMaterial] = []
+    options = {}
+    if suffix in (".glb", ".gltf"):
+        gltf = _Gltf(data, suffix, resolver)
+        materials = _gltf_materials(gltf, path, stage)
+        data = gltf.stripped(suffix)
+    elif suffix == ".ply":
+        texture = _ply_texture(data, path, stage)
+        if texture:
+            materials = [CanonMaterial(values=dict(_SIMPLE, Kd=(0.4, 0.4, 0.4), Ns=(1.0,)),
+                                       maps={"map_Kd": texture})]
+        options["skip_materials"] = True
+    loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], resolver=resolver, process=False, **options)
+    geometries = loaded.dump(concatenate=False) if isinstance(loaded, trimesh.Scene) else [loaded]
+    parts = [g for g in geometries if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    vertices, faces, uvs, normals, face_uv, face_vn, face_mat = [], [], [], [], [], [], []
+    nv = nt = nn = 0
+    for g in parts:
+        v = np.asarray(g.vertices, dtype=np.float64)
+        f = np.asarray(g.faces, dtype=np.int64)
+        uv = getattr(g.visual, "uv", None)
+        has_uv = uv is not None and len(uv) == len(v)
+        vn = g._cache.cache.get("vertex_normals")  # only normals the file stored (as trimesh's OBJ export)
+        has_vn = vn is not None and len(vn) == len(v)
+        material = getattr(g.visual, "material", None)
+        name = str(getattr(material, "name", "") or "")
+        index = int(name[len(_TAG):]) if name.startswith(_TAG) and name[len(_TAG):].isdigit() else -1
+        if suffix == ".ply" and materials:
+            index = 0
+        vertices.append(v)
+        faces.append(f + nv)
+        face_uv.append(f + nt if has_uv else np.full(f.shape, -1, np.int64))
+        face_vn.append(f + nn if has_vn else np.full(f.shape, -1, np.int64))
+        face_mat.append(np.full(len(f), index if index < len(materials) else -1, np.int64))
+        if has_uv:
+            uvs.append(np.asarray(uv, dtype=np.float64)[:, :2])
+            nt += len(v)
+        if has_vn:
+            normals.append(np.asarray(vn, dtype=np.float64))
+            nn += len(v)
+        nv += len(v)
+    if not parts:
+        return Canon(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    tri = np.concatenate(faces)
+    canon = Canon(np.concatenate(vertices), np.full(len(tri), 3, np.int64), tri.ravel(),
+                  uvs=np.concatenate(uvs) if uvs else np.zeros((0, 2)),
+                  normals=np.concatenate(normals) if normals else np.zeros((0, 3)))
+    canon.vt = np.concatenate(face_uv).ravel() if uvs else None
+    canon.vn = np.concatenate(face_vn).ravel() if normals else None
+    mats = np.concatenate(face_mat)
+    if (mats >= 0).any():
+        canon.material = mats
+        canon.materials = materials
+    return canon
