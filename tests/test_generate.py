@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from importlib import metadata
 import os
 import re
 import signal
@@ -35,7 +36,7 @@ def test_layout_and_records(procedural_dataset):
     out = procedural_dataset
     meta = json.loads((out / "dataset.json").read_text())
     assert meta["seed"] == 5 and meta["variant"] == "coco"
-    assert meta["versions"]["bpy"] == "5.0.1"
+    assert meta["versions"]["bpy"] == metadata.version("bpy")
     assert meta["counts"]["instances"] == 3 and meta["counts"]["views"] == 9
     assert meta["intrinsics"]["width"] == 96
     listed = set()

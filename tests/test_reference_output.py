@@ -1,7 +1,8 @@
 """The output of a fixed small run is pinned by sha256: a change that moves a pixel, a
 number in a camera file or a byte of a job must update ``fixtures/reference_output.json``
 on purpose (``SHAPENETCOCO_UPDATE_REFERENCE=1 pytest tests/test_reference_output.py``)
-and say why in its commit.
+and say why in its commit. Blender versions render differently, so each bpy version
+(3.11: 5.0.1, 3.13: 5.3.x) has its own pinned set.
 
 Cycles' shaded RGB and OpenImageDenoise pick CPU kernels by instruction set, so
 ``Color_00.png`` is compared by hash only on a CPU with the instruction sets the
@@ -13,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from importlib import metadata
 from pathlib import Path
 
 import pytest
@@ -65,11 +67,17 @@ def outputs(tmp_path_factory) -> dict[str, Path]:
 
 def test_output_matches_pinned_sha256(outputs):
     got = {name: digest(out) for name, out in outputs.items()}
+    bpy = metadata.version("bpy")
+    fixture = json.loads(FIXTURE.read_text()) if FIXTURE.exists() else {"by_bpy": {}}
     if os.environ.get("SHAPENETCOCO_UPDATE_REFERENCE"):
-        FIXTURE.write_text(json.dumps({"cpu_isa": cpu_isa(), "args": {"common": COMMON, **RUNS},
-                                       "sha256": got}, indent=1, sort_keys=True) + "\n")
-    pinned = json.loads(FIXTURE.read_text())
-    assert pinned["args"] == {"common": COMMON, **RUNS}, "the fixture was made with other arguments"
+        fixture["args"] = {"common": COMMON, **RUNS}
+        fixture["by_bpy"][bpy] = {"cpu_isa": cpu_isa(), "sha256": got}
+        FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+    assert fixture["args"] == {"common": COMMON, **RUNS}, "the fixture was made with other arguments"
+    if bpy not in fixture["by_bpy"]:
+        pytest.skip(f"no output pinned for bpy {bpy} (pinned: {', '.join(fixture['by_bpy'])}); "
+                    "pin it with SHAPENETCOCO_UPDATE_REFERENCE=1")
+    pinned = fixture["by_bpy"][bpy]
     same_isa = pinned["cpu_isa"] == cpu_isa()
     problems = []
     for name, files in pinned["sha256"].items():

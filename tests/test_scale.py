@@ -51,7 +51,7 @@ def test_shards_merge_into_one_run(single, tmp_path):
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    ray = pytest.importorskip("ray", reason="the [ray] extra is installed by .ci/run")
+    ray = pytest.importorskip("ray", reason="Ray is not installed (the test extra has it on Python 3.11)")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
