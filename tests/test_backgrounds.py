@@ -198,7 +198,8 @@ def test_load_panoramas():
     src = BundledPanoramas()
     d = src.describe()
     assert d["n_images"] == 8 and "city.exr" in d["names"]
-    assert Path(d["root"]).parts[-3:] == ("datafiles", "studiolights", "world")
+    assert d["root"] == "bpy:datafiles/studiolights/world"  # portable: no path of this machine
+    assert src.root.parts[-3:] == ("datafiles", "studiolights", "world")
     rng = np.random.default_rng(3)
     lum = []
     for _ in range(8):

@@ -175,7 +175,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
         c2w = np.array(camera["camera_to_world"], dtype=np.float64)
         centre, diag = np.array(camera["nocs"]["centre"], dtype=np.float64), float(camera["nocs"]["diagonal"])
         if K.shape != (3, 3) or w2c.shape != (4, 4) or c2w.shape != (4, 4) or centre.shape != (3,):
-            raise ValueError(f"K, world_to_camera, camera_to_world or nocs.centre has the wrong shape")
+            raise ValueError("K, world_to_camera, camera_to_world or nocs.centre has the wrong shape")
         if not (np.isfinite(K).all() and np.isfinite(w2c).all() and np.isfinite(c2w).all()
                 and np.isfinite(centre).all() and np.isfinite(diag) and diag > 0 and K[0, 0] > 0 and K[1, 1] > 0):
             raise ValueError("non-finite values, a diagonal <= 0 or a focal length <= 0")

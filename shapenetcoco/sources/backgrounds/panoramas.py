@@ -111,6 +111,10 @@ def _wrap_region(pano: np.ndarray, x0: int, x1: int, y0: int, y1: int) -> np.nda
     return pano[y0:y1][:, cols]
 
 
+#: How dataset.json names the panorama folder of the bpy wheel (reopened from this installation).
+BUNDLED_NAME = "bpy:datafiles/studiolights/world"
+
+
 class BundledPanoramas(BackgroundSource):
     """Random crops of the CC0 HDR panoramas shipped with ``bpy``.
 
@@ -152,7 +156,14 @@ class BundledPanoramas(BackgroundSource):
         return len(self.files)
 
     def describe(self) -> dict:
-        return {"kind": self.kind, "root": str(self.root), "n_images": len(self.files), "names": list(self.files)}
+        """The source as recorded in dataset.json; the bundled folder is named by package
+        (``bpy:studiolights/world``), not by this machine's path, so the record is portable."""
+        try:
+            bundled = self.root.resolve() == find_bundled_panorama_dir().resolve()
+        except BackgroundError:
+            bundled = False
+        root = BUNDLED_NAME if bundled else str(self.root)
+        return {"kind": self.kind, "root": root, "n_images": len(self.files), "names": list(self.files)}
 
     def _pano(self, spec: Mapping[str, Any]) -> tuple[Path, np.ndarray]:
         path = _safe_relpath(spec, self.root)

@@ -304,3 +304,13 @@ class SkimagePhotos(PhotoFolder):
 
     def __init__(self, names: Sequence[str] = SKIMAGE_PHOTO_NAMES, *, root: str | os.PathLike | None = None):
         super().__init__(_find_skimage_data() if root is None else root, include=list(names))
+
+    def describe(self) -> dict:
+        """As a photo folder, but scikit-image's own folder is named by package, not by path."""
+        d = super().describe()
+        try:
+            if Path(self.root).resolve() == _find_skimage_data().resolve():
+                d["root"] = "skimage:data"
+        except BackgroundError:
+            pass
+        return d
