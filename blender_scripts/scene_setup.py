@@ -164,14 +164,66 @@ def default_material():
     return mat
 
 
-def setup_world(scene, world_spec: dict) -> None:
+def setup_world(scene, world_spec: dict) -> dict:
+    """The world: a constant background colour, and a switchable environment branch.
+
+    Returns the handle that :func:`set_environment` takes. The environment branch looks
+    the panorama up in direction ``rotation @ d`` for a world direction ``d``: three dot
+    products with the matrix rows (not a Mapping node, whose Euler order would be one more
+    convention to get right).
+    """
     world = bpy.data.worlds.new("world")
     world.use_nodes = True
-    background = world.node_tree.nodes.get("Background")
+    nodes, links = world.node_tree.nodes, world.node_tree.links
+    background = nodes.get("Background")
     colour = world_spec.get("color", [1.0, 1.0, 1.0])
+    strength = float(world_spec.get("strength", 0.5))
     background.inputs["Color"].default_value = (*colour, 1.0)
-    background.inputs["Strength"].default_value = float(world_spec.get("strength", 0.5))
+    background.inputs["Strength"].default_value = strength
+    coords = nodes.new("ShaderNodeTexCoord")
+    rows = []
+    combine = nodes.new("ShaderNodeCombineXYZ")
+    for axis in "XYZ":
+        dot = nodes.new("ShaderNodeVectorMath")
+        dot.operation = "DOT_PRODUCT"
+        links.new(coords.outputs["Generated"], dot.inputs[0])  # the world direction of the ray
+        links.new(dot.outputs["Value"], combine.inputs[axis])
+        rows.append(dot)
+    texture = nodes.new("ShaderNodeTexEnvironment")
+    texture.interpolation = "Linear"
+    links.new(combine.outputs["Vector"], texture.inputs["Vector"])
     scene.world = world
+    return {"world": world, "background": background, "texture": texture, "rows": rows,
+            "colour": (*colour, 1.0), "strength": strength, "images": {}, "linked": None}
+
+
+def set_environment(handle: dict, environment: dict | None) -> None:
+    """Light with an equirectangular panorama (``{"path", "rotation", "strength"}``), or
+    with the constant world colour when ``environment`` is None."""
+    world = handle["world"]
+    links = world.node_tree.links
+    background, texture = handle["background"], handle["texture"]
+    if handle["linked"] is not None:
+        links.remove(handle["linked"])
+        handle["linked"] = None
+    if environment is None:
+        background.inputs["Color"].default_value = handle["colour"]
+        background.inputs["Strength"].default_value = handle["strength"]
+        return
+    path = environment["path"]
+    image = handle["images"].get(path)
+    if image is None:
+        image = bpy.data.images.load(path, check_existing=True)
+        try:
+            image.colorspace_settings.name = "Linear Rec.709"  # EXR default; radiance, not colour data
+        except TypeError:
+            pass
+        handle["images"][path] = image
+    texture.image = image
+    for dot, row in zip(handle["rows"], environment["rotation"]):
+        dot.inputs[1].default_value = [float(x) for x in row]
+    background.inputs["Strength"].default_value = float(environment["strength"])
+    handle["linked"] = links.new(texture.outputs["Color"], background.inputs["Color"])
 
 
 def make_camera(scene, settings: dict):

@@ -71,6 +71,7 @@ from scene_setup import (  # noqa: E402
     set_peel_quality,
     import_mesh,
     setup_world,
+    set_environment,
     make_camera,
     place_camera,
     place_lights,
@@ -217,7 +218,7 @@ def run_job(job: dict) -> dict:
     width, height = settings["width"], settings["height"]
     setup_render(scene, settings)
     device = setup_device(scene, settings.get("device", "cpu"))
-    setup_world(scene, job.get("world", {}))
+    world = setup_world(scene, job.get("world", {}))
     objects = import_mesh(job["mesh"]["path"])
     cam = make_camera(scene, settings)
     raw = job["raw_dir"]
@@ -232,10 +233,12 @@ def run_job(job: dict) -> dict:
         for view in views:
             place_camera(cam, view, width, height)
             lights = place_lights(scene, view.get("lights", []), lights)
+            set_environment(world, view.get("environment"))
             per_view["rgb"].append(render_to(scene, os.path.join(raw, f"rgb_{view['index']:04d}.exr"), False))
             timings["rgb"] += per_view["rgb"][-1]
         for obj in lights:
             obj.hide_render = True
+        set_environment(world, None)  # the peel renders see no light
         scene.render.engine = "CYCLES"
 
     t1 = time.perf_counter()

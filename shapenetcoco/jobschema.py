@@ -65,6 +65,11 @@ default given.
     ``energy`` (number >= 0, watts), ``size`` (number >= 0, mesh units: side of
     the square area light), ``color`` (3 numbers, linear RGB, optional,
     default ``[1, 1, 1]``).
+    ``environment`` (object, optional): light this view's shaded render with an
+    equirectangular HDR panorama instead of the world colour: ``path`` (str: an EXR
+    file, Blender's equirectangular convention), ``rotation`` (3x3 numbers: the
+    panorama is looked up in direction ``rotation @ d`` for a world direction ``d``)
+    and ``strength`` (number >= 0: linear multiplier of the panorama's radiance).
 ``raw_dir`` (str, required): folder (created if missing) where the worker
     writes ``rgb_*.exr`` and ``peel_*.exr`` (see ``blender_scripts/worker.py``).
 
@@ -127,6 +132,20 @@ def _get(mapping, key, where):
     if not isinstance(mapping, dict) or key not in mapping:
         raise JobError(f"{where}{key}: missing")
     return mapping[key]
+
+
+def _environment(where: str, env) -> None:
+    if not isinstance(env, dict):
+        raise JobError(f"{where[:-1]}: expected a JSON object")
+    path = _get(env, "path", where)
+    if not isinstance(path, str) or not os.path.isfile(path):
+        raise JobError(f"{where}path: {path!r} is not a file")
+    R = _matrix(where + "rotation", _get(env, "rotation", where), 3, 3)
+    for i in range(3):
+        for j in range(3):
+            if abs(sum(R[i][k] * R[j][k] for k in range(3)) - (1.0 if i == j else 0.0)) > 1e-6:
+                raise JobError(f"{where}rotation: not a rotation matrix")
+    _number(where + "strength", _get(env, "strength", where), 0)
 
 
 def check_job(job) -> None:
@@ -196,6 +215,8 @@ def check_job(job) -> None:
             _number(lw + "size", _get(light, "size", lw), 0)
             if "color" in light:
                 _vector3(lw + "color", light["color"])
+        if "environment" in view:
+            _environment(where + "environment.", view["environment"])
     raw = _get(job, "raw_dir", "")
     if not isinstance(raw, str) or not raw:
         raise JobError("raw_dir: expected a folder path")

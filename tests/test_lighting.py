@@ -1,0 +1,106 @@
+"""Image-based lighting: the panorama lights the object, rotated as the job says.
+
+A sphere is rendered by the real Blender worker under a synthetic panorama that is
+black except for one bright disc. Rotating the panorama about the vertical moves the
+sphere's lit side by the same angle: light from world +X brightens the image's right
+half, from -X the left half, from +Z (behind the camera) the middle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from shapenetcoco.io.exr import read_channels
+from shapenetcoco.jobschema import JOB_VERSION, JobError, check_job
+from shapenetcoco.render import WorkerProcess
+
+pytestmark = pytest.mark.blender
+
+W, H = 64, 48
+F = 70.0
+
+
+def bright_disc_panorama(path, width=256, height=128, radius_deg=25.0):
+    """Equirectangular EXR (Blender's convention): black, with a disc of radiance 40 around +X."""
+    import OpenEXR
+
+    cols = (np.arange(width) + 0.5) / width
+    rows = (np.arange(height) + 0.5) / height
+    lon = (0.5 - cols)[None, :] * 2 * math.pi        # atan2(y, x) of each column
+    lat = (0.5 - rows)[:, None] * math.pi            # asin(z) of each row
+    d = np.stack([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat) * np.ones_like(lon)], -1)
+    disc = d[..., 0] > math.cos(math.radians(radius_deg))
+    rgb = np.where(disc[..., None], 40.0, 0.0).astype(np.float32) * np.ones(3, np.float32)
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"RGB": np.ascontiguousarray(rgb)}).write(str(path))
+
+
+def rot_y(deg: float) -> list:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+
+
+def sphere_job(tmp_path, rotations):
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    obj = tmp_path / "sphere.obj"
+    mesh.export(str(obj))
+    pano = tmp_path / "disc.exr"
+    bright_disc_panorama(pano)
+    # camera on +Z looking at the origin, world +Y up: OpenCV x = +X, y = -Y, z = -Z
+    w2c = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 3.0], [0.0, 0.0, 0.0, 1.0]]
+    K = [[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]]
+    views = [{"index": i, "K": K, "world_to_camera": w2c, "lights": [],
+              "environment": {"path": str(pano), "rotation": rot, "strength": 1.0}}
+             for i, rot in enumerate(rotations)]
+    job = {"version": JOB_VERSION, "key": "test/sphere", "mesh": {"path": str(obj)},
+           "nocs": {"centre": [0.0, 0.0, 0.0], "diagonal": math.sqrt(3.0)},
+           "render": {"width": W, "height": H, "samples": 16, "denoise": "none", "max_bounces": 0, "layers": 1,
+                      "seed": 0, "clip_start": 1.0, "clip_end": 5.0},
+           "world": {"color": [1.0, 1.0, 1.0], "strength": 0.5},
+           "views": views, "raw_dir": str(tmp_path / "raw")}
+    check_job(job)
+    return job
+
+
+def test_rotating_the_panorama_moves_the_lit_side(tmp_path):
+    # rotation @ d is the panorama direction of world direction d; the disc is at panorama +X
+    rotations = [rot_y(0.0), rot_y(180.0), rot_y(90.0)]  # light from world +X, -X, +Z
+    job = sphere_job(tmp_path, rotations)
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    worker = WorkerProcess(tmp_path / "worker.log")
+    try:
+        worker.run(tmp_path / "job.json", 300)
+    finally:
+        worker.close()
+    thirds = []
+    for view in range(3):
+        rgb = read_channels(tmp_path / "raw" / f"rgb_{view:04d}.exr")
+        lum = (rgb["R"] + rgb["G"] + rgb["B"]) / 3
+        mask = rgb["A"] > 0.99
+        cols = np.nonzero(mask.any(0))[0]
+        x0, x1 = cols.min(), cols.max() + 1
+        edges = np.linspace(x0, x1, 4).round().astype(int)
+        thirds.append([float(lum[:, a:b][mask[:, a:b]].mean()) for a, b in zip(edges[:-1], edges[1:])])
+    (left, mid, right) = thirds[0]
+    assert right > 5 * left + 1e-3, thirds
+    (left, mid, right) = thirds[1]
+    assert left > 5 * right + 1e-3, thirds
+    (left, mid, right) = thirds[2]
+    assert mid > 1.15 * max(left, right) and abs(left - right) < 0.1 * mid, thirds  # lit from the front
+
+
+def test_environment_is_checked(tmp_path):
+    job = sphere_job(tmp_path, [rot_y(0.0)])
+    bad = json.loads(json.dumps(job))
+    bad["views"][0]["environment"]["rotation"] = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    with pytest.raises(JobError, match="rotation: not a rotation"):
+        check_job(bad)
+    bad = json.loads(json.dumps(job))
+    bad["views"][0]["environment"]["path"] = str(tmp_path / "missing.exr")
+    with pytest.raises(JobError, match="environment.path"):
+        check_job(bad)
