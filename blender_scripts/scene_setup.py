@@ -148,19 +148,60 @@ def import_mesh(path: str) -> list:
     for obj in objects:
         obj.matrix_world = Matrix.Identity(4)
         faces += len(obj.data.polygons)
+        coloured = len(obj.data.color_attributes) > 0
         if not obj.data.materials:
-            obj.data.materials.append(default_material())
+            obj.data.materials.append(default_material(white=coloured))
+        if coloured:
+            apply_vertex_colours(obj)
     if faces == 0:
         raise RuntimeError(f"{path} has no faces after import")
     return objects
 
 
-def default_material():
-    mat = bpy.data.materials.get("__default") or bpy.data.materials.new("__default")
+def apply_vertex_colours(obj) -> None:
+    """Multiply each material's base colour (factor or texture) by the mesh's colour
+    attribute, as glTF does; the peel's albedo follows the Base Color input, so it gets
+    the product too."""
+    layer = obj.data.color_attributes[0].name
+    for slot in obj.material_slots:
+        material = slot.material
+        if material is None or not material.use_nodes:
+            continue
+        coloured = material.copy()
+        coloured.name = f"{material.name}__vertex_colours"
+        nodes, links = coloured.node_tree.nodes, coloured.node_tree.links
+        bsdf = next((n for n in nodes if n.type == "BSDF_PRINCIPLED"), None)
+        if bsdf is None:
+            continue
+        base = bsdf.inputs["Base Color"]
+        attribute = nodes.new("ShaderNodeVertexColor")
+        attribute.layer_name = layer
+        mix = nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        mix.blend_type = "MULTIPLY"
+        mix.inputs["Factor"].default_value = 1.0
+        a, b = (next(i for i in mix.inputs if i.type == "RGBA" and i.name == n) for n in "AB")
+        result = next(o for o in mix.outputs if o.type == "RGBA")
+        if base.is_linked:
+            links.new(base.links[0].from_socket, a)
+        else:
+            a.default_value = tuple(base.default_value)
+        links.new(attribute.outputs["Color"], b)
+        links.new(result, base)
+        slot.material = coloured
+
+
+def default_material(white: bool = False):
+    """Grey for a mesh without material; white where vertex colours give the colour."""
+    name = "__default_white" if white else "__default"
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
     mat.use_nodes = True
     bsdf = mat.node_tree.nodes.get("Principled BSDF")
     if bsdf is not None:
-        bsdf.inputs["Base Color"].default_value = (0.7, 0.7, 0.7, 1.0)
+        bsdf.inputs["Base Color"].default_value = (1.0, 1.0, 1.0, 1.0) if white else (0.7, 0.7, 0.7, 1.0)
+        if white:  # scanned colours carry their own shading: no added highlight
+            bsdf.inputs["Specular IOR Level"].default_value = 0.0
+            bsdf.inputs["Roughness"].default_value = 1.0
     return mat
 
 

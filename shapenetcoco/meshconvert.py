@@ -10,13 +10,20 @@ like an MTL's:
 - GLB/GLTF: before trimesh sees the JSON, its images and textures are removed and each
   material is replaced by a tagged one carrying only its base colour factor. Per glTF
   material the base colour image (``baseColorTexture``, or the ``EXT_texture_webp``
-  source) is checked and becomes ``map_Kd``; the base colour factor becomes ``Kd`` (and
-  ``d`` for ``alphaMode`` BLEND), roughness ``Ns`` as trimesh's OBJ export converts it.
-  Other glTF maps are not used (as before).
+  source) is checked and becomes ``map_Kd``, multiplied by the base colour factor (in
+  linear light, into a PNG copy) where the factor is not white; without an image the
+  factor is ``Kd``. The factor's alpha becomes ``d`` for ``alphaMode`` BLEND;
+  ``metallicFactor`` and ``roughnessFactor`` (glTF defaults 1) become ``Pm`` and ``Pr``,
+  which Blender's importer puts on the Principled BSDF as they are. Not carried: the
+  metallic-roughness, normal, occlusion and emissive textures, a texture's alpha
+  channel, ``alphaMode`` MASK's cut-out (the surface is opaque), KHR extensions.
 - PLY: the ``TextureFile`` named in the header (checked like an MTL map) becomes the
   ``map_Kd`` of one material; Ka/Kd/Ks 0.4 and Ns 1, as trimesh's OBJ export writes it.
-- Vertex and face colours are not carried (Blender's OBJ import would not shade with
-  them either).
+- Vertex colours are carried (``Canon.colours``, sRGB-encoded as an OBJ's ``v x y z r g
+  b``): PLY and OFF colours as stored (8-bit values that viewers show as sRGB), glTF's
+  ``COLOR_0`` converted from linear, as the glTF spec defines it. The worker multiplies
+  them with the material's base colour (and texture), as glTF does. A part without
+  colours in a mesh with some is white. Face colours are not carried.
 """
 
 from __future__ import annotations
@@ -33,8 +40,9 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import Resolver
 
+from .colour import linear_to_srgb
 from .objcanon import Canon, CanonMaterial
-from .textures import Rejected, TextureStage, read_contained
+from .textures import Rejected, TextureStage, read_contained, tint
 
 MAX_MESH_BYTES = 2 << 30
 _TAG = "__shapenetcoco_material_"
@@ -159,8 +167,9 @@ def _gltf_materials(gltf: _Gltf, path: Path, stage: TextureStage) -> list[CanonM
         factor = _number_list(pbr.get("baseColorFactor", [1, 1, 1, 1]), 4, [1.0, 1.0, 1.0, 1.0])
         canon = CanonMaterial(values=dict(_SIMPLE, Kd=tuple(factor[:3])))
         rough = _number_list([pbr.get("roughnessFactor", 1.0)], 1, [1.0])[0]
-        rough = float(np.clip(rough, (2.0 / 1002.0) ** 0.25, 1.0))
-        canon.values["Ns"] = (2.0 / rough ** 4 - 2.0,)
+        metal = _number_list([pbr.get("metallicFactor", 1.0)], 1, [1.0])[0]
+        canon.values["Pr"] = (float(np.clip(rough, 0.0, 1.0)),)  # Blender reads Pr/Pm as they are
+        canon.values["Pm"] = (float(np.clip(metal, 0.0, 1.0)),)
         if material.get("alphaMode") == "BLEND" and factor[3] < 1:
             canon.values["d"] = (max(0.0, factor[3]),)
         where = f"material {material.get('name') or i!r} of {path.name}"
@@ -169,6 +178,9 @@ def _gltf_materials(gltf: _Gltf, path: Path, stage: TextureStage) -> list[CanonM
             if image is not None:
                 label, blob = gltf.image(image)
                 staged = stage.from_bytes(label, blob, where)
+                if staged and any(abs(f - 1.0) > 1e-6 for f in factor[:3]):
+                    # Blender's OBJ import ignores Kd beside map_Kd: the product goes into the copy
+                    staged = tint(stage, staged, factor[:3]) or staged
                 if staged:
                     canon.maps["map_Kd"] = staged
         except Rejected as exc:
@@ -196,6 +208,21 @@ def _ply_texture(data: bytes, path: Path, stage: TextureStage) -> str | None:
     return None
 
 
+def _vertex_colours(g, linear: bool) -> np.ndarray | None:
+    """(n, 3) float64 sRGB-encoded vertex colours of a trimesh part, or None."""
+    raw = None
+    attributes = getattr(g.visual, "vertex_attributes", None)
+    if attributes is not None and "color" in attributes:  # glTF COLOR_0 beside a texture
+        raw = np.asarray(attributes["color"])
+    elif isinstance(g.visual, trimesh.visual.ColorVisuals) and g.visual.kind == "vertex":
+        raw = np.asarray(g.visual.vertex_colors)
+    if raw is None or raw.ndim != 2 or raw.shape[1] < 3 or len(raw) != len(g.vertices):
+        return None
+    scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(raw.dtype, 1.0)
+    values = np.clip(np.nan_to_num(raw[:, :3].astype(np.float64) / scale, nan=1.0), 0.0, 1.0)
+    return linear_to_srgb(values).astype(np.float64) if linear else values
+
+
 def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
     """The canonical mesh of a PLY, GLB/GLTF, OFF or STL file whose bytes are ``data``."""
     suffix = path.suffix.lower()
@@ -215,7 +242,7 @@ def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
     loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], resolver=resolver, process=False, **options)
     geometries = loaded.dump(concatenate=False) if isinstance(loaded, trimesh.Scene) else [loaded]
     parts = [g for g in geometries if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-    vertices, faces, uvs, normals, face_uv, face_vn, face_mat = [], [], [], [], [], [], []
+    vertices, faces, uvs, normals, face_uv, face_vn, face_mat, colours = [], [], [], [], [], [], [], []
     nv = nt = nn = 0
     for g in parts:
         v = np.asarray(g.vertices, dtype=np.float64)
@@ -230,6 +257,7 @@ def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
         if suffix == ".ply" and materials:
             index = 0
         vertices.append(v)
+        colours.append(_vertex_colours(g, linear=suffix in (".glb", ".gltf")))
         faces.append(f + nv)
         face_uv.append(f + nt if has_uv else np.full(f.shape, -1, np.int64))
         face_vn.append(f + nn if has_vn else np.full(f.shape, -1, np.int64))
@@ -249,6 +277,8 @@ def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
                   normals=np.concatenate(normals) if normals else np.zeros((0, 3)))
     canon.vt = np.concatenate(face_uv).ravel() if uvs else None
     canon.vn = np.concatenate(face_vn).ravel() if normals else None
+    if any(c is not None for c in colours):
+        canon.colours = np.concatenate([np.ones((len(v), 3)) if c is None else c for v, c in zip(vertices, colours)])
     mats = np.concatenate(face_mat)
     if (mats >= 0).any():
         canon.material = mats

@@ -6,7 +6,8 @@ user's OBJ or MTL. Every mesh is parsed here (OBJ) or by trimesh (PLY, GLB/GLTF,
 ``meshconvert.py``) into a :class:`Canon`, and :func:`write` writes it back as
 
 - ``model.obj``: one ``mtllib model.mtl``, ``v x y z`` (shortest round-trip decimal of the
-  float64 read), ``vt u v``, ``vn x y z``, then the faces in file order with ``usemtl
+  float64 read; ``v x y z r g b`` for a mesh with vertex colours, sRGB-encoded in [0, 1],
+  which Blender's importer turns into a linear colour attribute), ``vt u v``, ``vn x y z``, then the faces in file order with ``usemtl
   mat_NNN`` and ``s 1`` / ``s off`` where they change; ``f`` lines carry 1-based
   ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners, polygons as read (not triangulated);
 - ``model.mtl``: ``newmtl mat_NNN`` per material used, only the numeric statements
@@ -66,6 +67,7 @@ class Canon:
     material: np.ndarray | None = None  # (F,) int64 or None: no materials at all
     smooth: np.ndarray | None = None    # (F,) bool or None: all flat (no ``s`` statement)
     materials: list[CanonMaterial] = field(default_factory=list)
+    colours: np.ndarray | None = None   # (n, 3) float64 vertex colours, sRGB-encoded in [0, 1], or None
 
     def triangles(self) -> np.ndarray:
         """(T, 3) vertex indices of the fan triangulation of every face."""
@@ -196,6 +198,8 @@ def _parse_fast(lines: list[bytes]) -> ParsedObj | None:
         raise ObjParseError("faces name missing vertices (truncated file?)")
     canon = Canon(vertices[:, :3].copy(), sizes, cv, uvs=uvs[:, :2] if uvs.shape[1] >= 2 else
                   np.concatenate([uvs, np.zeros((len(uvs), 1))], axis=1), normals=normals)
+    if vertices.shape[1] >= 6:  # v x y z r g b [a]
+        canon.colours = _colours(vertices[:, 3:6])
     canon.vt = _per_face(ct, len(uvs), sizes) if with_t.any() else None
     canon.vn = _per_face(cn, len(normals), sizes) if with_n.any() else None
     if names:
@@ -217,6 +221,7 @@ def _parse_lines(lines: list[bytes]) -> ParsedObj:
     fsmooth: list[bool] = []
     mtllibs: list[bytes] = []
     names: dict[bytes, int] = {}
+    colours: dict[int, list[float]] = {}
     mat, smooth, skipped, first_skipped = -1, False, 0, 0
     for number, raw in enumerate(lines, 1):
         parts = raw.split()
@@ -225,6 +230,11 @@ def _parse_lines(lines: list[bytes]) -> ParsedObj:
         key = parts[0]
         if key == b"v":
             vs.append(_vector(parts, 3, number, "vertex"))
+            if len(parts) >= 7:
+                try:
+                    colours[len(vs) - 1] = [float(x) for x in parts[4:7]]
+                except ValueError:
+                    pass
         elif key == b"vt":
             vts.append(_vector(parts, 2, number, "texture coordinate"))
         elif key == b"vn":
@@ -276,11 +286,22 @@ def _parse_lines(lines: list[bytes]) -> ParsedObj:
                   normals=np.array(vns, dtype=np.float64).reshape(-1, 3))
     canon.vt = _per_face(np.array(ct, dtype=np.int64), len(vts), size_arr)
     canon.vn = _per_face(np.array(cn, dtype=np.int64), len(vns), size_arr)
+    if colours:
+        table = np.ones((len(vertices), 3))  # a vertex without a colour is white, as in Blender
+        index = np.fromiter(colours, dtype=np.int64)
+        table[index] = np.array(list(colours.values()), dtype=np.float64)
+        canon.colours = _colours(table)
     if names:
         canon.material = np.array(fmat, dtype=np.int64)
     if any(fsmooth):
         canon.smooth = np.array(fsmooth, dtype=bool)
     return ParsedObj(canon, mtllibs, list(names), skipped, first_skipped)
+
+
+def _colours(values: np.ndarray) -> np.ndarray:
+    """Vertex colours as read, clipped to [0, 1] (non-finite values: white)."""
+    values = np.where(np.isfinite(values), values, 1.0)
+    return np.clip(values, 0.0, 1.0).astype(np.float64)
 
 
 def _per_face(index: np.ndarray, count: int, sizes: np.ndarray) -> np.ndarray | None:
@@ -336,7 +357,11 @@ def write(canon: Canon, out: Path) -> Path:
                     f.write(f"{key} {m.maps[key]}\n")
     with open(out / OBJ_NAME, "w", encoding="ascii") as f:
         f.write(f"# canonical OBJ written by shapenetcoco\nmtllib {MTL_NAME}\n")
-        _rows(f, "v %r %r %r\n", canon.vertices.astype(np.float64))
+        if canon.colours is not None and len(canon.colours) == len(canon.vertices):
+            _rows(f, "v %r %r %r %r %r %r\n", np.concatenate([canon.vertices, canon.colours], axis=1)
+                  .astype(np.float64))
+        else:
+            _rows(f, "v %r %r %r\n", canon.vertices.astype(np.float64))
         _rows(f, "vt %r %r\n", canon.uvs.astype(np.float64))
         _rows(f, "vn %r %r %r\n", canon.normals.astype(np.float64))
         _write_faces(f, canon, material)

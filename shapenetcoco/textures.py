@@ -299,3 +299,27 @@ class TextureStage:
         finally:
             incoming.unlink(missing_ok=True)
         return name
+
+
+def tint(stage: TextureStage, name: str, factor) -> str | None:
+    """A PNG copy of the staged texture ``name`` multiplied by the linear RGB ``factor``
+    (glTF's base colour factor times texture: the texture is sRGB-encoded, the product is
+    formed in linear light and encoded again; alpha kept). None where it cannot be read
+    (HDR and EXR textures are linear already and are not tinted)."""
+    import numpy as np
+    from PIL import Image
+
+    from .colour import linear_to_srgb, srgb_to_linear
+
+    src = stage.out / name
+    try:
+        with Image.open(src) as im:
+            im.load()
+            rgba = np.asarray(im.convert("RGBA"), dtype=np.float64) / 255.0
+    except Exception:
+        return None
+    rgba[..., :3] = linear_to_srgb(srgb_to_linear(rgba[..., :3]) * np.asarray(factor, dtype=np.float64)[:3])
+    out = f"tex_{stage._count:03d}.png"
+    stage._count += 1
+    Image.fromarray(np.round(np.clip(rgba, 0, 1) * 255).astype(np.uint8), "RGBA").save(stage.out / out, format="PNG")
+    return out
