@@ -270,3 +270,35 @@ def instance_paths(record: Mapping) -> list[str]:
         if any(p in ("..", ".", "") for p in rel.split("/")) or "\x00" in rel or "\\" in rel:
             raise UnsafePath(f"{rel!r} is not a plain relative path")
     return list(files)
+
+
+# ---------------------------------------------------------------- object coordinates
+
+
+def load_view(folder: str | Path, index: int) -> dict:
+    """One view's ``Layers.exr`` channels and ``Camera.json`` record:
+    ``{"layers": {channel: (H, W) float32}, "camera": dict}``."""
+    import json
+
+    from .io.exr import read_channels
+
+    return {"layers": read_channels(frame_path(folder, index, LAYERS)),
+            "camera": json.loads(frame_path(folder, index, CAMERA).read_text())}
+
+
+def object_coordinates(view: Mapping, hit: str = "first") -> np.ndarray:
+    """The model-space coordinate map of a view: ``(H, W, 3)`` float64 in mesh units.
+
+    ``view`` is :func:`load_view`'s dict. NOCS is ``(p - centre) / diagonal + 0.5`` with the
+    ``nocs`` centre and diagonal recorded in ``Camera.json``, so ``p = (nocs - 0.5) *
+    diagonal + centre`` is the point of the model file (in the frame the cameras use, the
+    file's own) that the pixel centre's ray hits first (``hit="first"``, ``nocs_00``) or
+    last (``hit="last"``, ``nocs_01``); exact to the float32 storage of the NOCS values.
+    NaN where the ray misses the object.
+    """
+    layer, mask = {"first": (EXR_NOCS_00, EXR_MASK_00), "last": (EXR_NOCS_01, EXR_MASK_01)}[hit]
+    nocs = stack(view["layers"], layer).astype(np.float64)
+    frame = view["camera"]["nocs"]
+    points = (nocs - 0.5) * float(frame["diagonal"]) + np.asarray(frame["centre"], dtype=np.float64)
+    points[channel(view["layers"], mask) < 0.5] = np.nan
+    return points

@@ -142,3 +142,31 @@ def test_pngs_equal_quantised_exr(procedural_dataset):
         expect = np.round(linear_to_srgb(np.clip(rgb(ch, "peel_01"), 0, 1)) * 255).astype(np.uint8)
         assert np.abs(peel[mask].astype(int) - expect[mask]).max() <= 1
         assert (peel[~mask] == 255).all()
+
+
+def test_object_coordinates_lie_on_the_mesh_along_the_pixel_rays(procedural_dataset):
+    """contract.object_coordinates: NOCS plus the recorded transform is the model-space hit point."""
+    from shapenetcoco import contract
+
+    record = instances(procedural_dataset)[0]
+    mesh = mesh_of(procedural_dataset, record)
+    folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
+    checked = 0
+    for index in range(record["views"]):
+        view = contract.load_view(folder, index)
+        K, w2c = np.array(view["camera"]["K"]), np.array(view["camera"]["world_to_camera"])
+        diagonal = view["camera"]["nocs"]["diagonal"]
+        for hit in ("first", "last"):
+            points = contract.object_coordinates(view, hit)
+            found = ~np.isnan(points[..., 0])
+            assert (found == (view["layers"]["mask_00.Y"] > 0.5)).all()
+            p = points[found]
+            cam = p @ w2c[:3, :3].T + w2c[:3, 3]
+            uv = cam @ K.T
+            uv = uv[:, :2] / uv[:, 2:]
+            rows, cols = np.nonzero(found)
+            assert np.abs(uv - np.stack([cols, rows], axis=1)).max() < 0.02  # on the pixel centre's ray
+            _, distance, _ = trimesh.proximity.closest_point(mesh, p)
+            assert np.percentile(distance, 99) < 1e-4 * diagonal  # on the surface
+            checked += len(p)
+    assert checked > 200
