@@ -13,6 +13,7 @@ import numpy as np
 from mathutils import Matrix
 
 MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
+ENVIRONMENT_MAP_RESOLUTION = 512  # importance map of a panorama that lights the object
 
 
 def reset_scene() -> None:
@@ -250,7 +251,12 @@ def set_environment(handle: dict, environment: dict | None) -> None:
     if environment is None:
         background.inputs["Color"].default_value = handle["colour"]
         background.inputs["Strength"].default_value = handle["strength"]
+        world.cycles.sampling_method = "AUTOMATIC"
         return
+    # the automatic importance map of a 1024x512 panorama costs ~2.6 s per view on 2 cores
+    # (it is rebuilt whenever the rotation changes); 512 costs ~0.02 s and still resolves the sun
+    world.cycles.sampling_method = "MANUAL"
+    world.cycles.sample_map_resolution = ENVIRONMENT_MAP_RESOLUTION
     path = environment["path"]
     image = handle["images"].get(path)
     if image is None:

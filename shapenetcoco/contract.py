@@ -113,7 +113,7 @@ VIEW_FILES = (*PNG_FILES, LAYERS, POSE, CAMERA)
 #: {"kind": "white"} for white), warnings (a list of strings, empty when none) and a
 #: one-line convention.
 CAMERA_KEYS = ("K", "width", "height", "world_to_camera", "camera_to_world", "nocs", "azimuth", "elevation",
-               "distance", "distance_normalised", "background", "warnings", "convention")
+               "distance", "distance_normalised", "background", "lighting", "warnings", "convention")
 CAMERA_CONVENTION = ("OpenCV camera (x right, y down, z forward), K with pixel centres at integers; "
                      "world = the model file's frame; CameraPose.json: see README 'Cameras'")
 VIEW_SUFFIXES = tuple(f.suffix for f in VIEW_FILES)

@@ -30,6 +30,30 @@ def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
     return np.random.default_rng(int.from_bytes(digest[:8], "big"))
 
 
+def lighting_mode(settings: RenderSettings) -> str:
+    """``"environment"`` (the panorama lights the object) or ``"camera"`` (the preset's
+    camera-relative lights); ``auto`` picks the panorama when the backgrounds are panoramas."""
+    mode = getattr(settings, "lighting", "auto")
+    if mode == "auto":
+        return "environment" if (settings.background or {}).get("kind") == "panoramas" else "camera"
+    return mode
+
+
+def environment(background, spec: dict, world_to_camera: np.ndarray) -> dict:
+    """The job's ``environment`` of a view whose background is the panorama view ``spec``.
+
+    The background shows the panorama in direction ``C @ d_cam`` for a camera direction
+    ``d_cam`` (``C``: the spec's camera-to-panorama rotation); a world direction ``d`` is
+    ``R_w2c @ d`` in the camera, so Blender's world must look the panorama up in direction
+    ``C @ R_w2c @ d``: the object is lit by the panorama the camera sees behind it.
+    """
+    from .sources.backgrounds.projection import camera_to_panorama
+
+    rotation = camera_to_panorama(spec["yaw_deg"], spec["pitch_deg"], spec["roll_deg"]) @ world_to_camera[:3, :3]
+    return {"path": str(background.root / spec["path"]), "rotation": rotation.tolist(),
+            "strength": float(spec["exposure"])}
+
+
 def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,
               background=None, device: str = "cpu") -> tuple[dict, list[dict], list]:
     """The job of one instance, per-view metadata, and per-view background images.
@@ -46,6 +70,7 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
     bg_rng = stream(seed, item.key, "backgrounds")
     views, meta, images = [], [], []
     distances = []
+    mode = lighting_mode(settings)
     for index in range(int(settings.views)):
         cam = cameras.sample_view(cam_rng, intr, settings, mesh.diagonal, mesh.centre)
         lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"],
@@ -56,9 +81,15 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
         view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
         image, view_meta["background"], view_meta["warnings"] = None, {"kind": "white"}, []
         if background is not None:
-            spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height)
+            spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height, intrinsics=intr)
             view_meta["background"] = spec
             view_meta["warnings"] = list(warnings)
+        view_meta["lighting"] = {"mode": "camera", "lights": len(lights)}
+        if mode == "environment":
+            env = environment(background, view_meta["background"], cam["world_to_camera"])
+            views[-1]["environment"], views[-1]["lights"] = env, []
+            view_meta["lighting"] = {"mode": "environment", "panorama": view_meta["background"]["path"],
+                                     "world_to_panorama": env["rotation"], "strength": env["strength"]}
         meta.append(view_meta)
         images.append(image)
     render_seed = int.from_bytes(hashlib.sha256(f"{seed}/{item.key}/render".encode()).digest()[:4], "big")

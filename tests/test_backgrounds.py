@@ -159,9 +159,11 @@ def test_choose_deterministic(kind, photo_dir):
     if kind != "white":
         assert specs(8) != a
         # the draws do not depend on the output size being known
-        keep = ("path", "flip")
+        keep = {"panoramas": ("path", "yaw_deg", "pitch_deg", "roll_deg", "exposure"),
+                "skimage": ("path", "scale", "u", "v", "flip"), "photos": ("path", "scale", "u", "v", "flip")}[kind]
         assert [{k: s[k] for k in keep} for s in specs(7, sized=False)] == [{k: s[k] for k in keep} for s in a]
-        assert all("crop" in s for s in a)
+        resolved = "camera" if kind == "panoramas" else "crop"
+        assert all(resolved in s for s in a)
     else:
         assert a == [{"kind": "white"}] * 6
 
@@ -195,6 +197,8 @@ def test_load_skimage():
 
 
 def test_load_panoramas():
+    from shapenetcoco.sources.backgrounds.projection import default_camera
+
     src = BundledPanoramas()
     d = src.describe()
     assert d["n_images"] == 8 and "city.exr" in d["names"]
@@ -204,38 +208,57 @@ def test_load_panoramas():
     lum = []
     for _ in range(8):
         spec = src.choose(rng, W, H)
-        fov = (spec["crop"][2] - spec["crop"][0]) / spec["image_size"][0] * 360
-        assert 60 - 1e-6 <= fov <= 100 + 1e-6 and spec["exposure"] > 0
+        assert set(spec) == {"kind", "path", "yaw_deg", "pitch_deg", "roll_deg", "exposure", "camera"}
+        assert -10 <= spec["pitch_deg"] <= 15 and abs(spec["roll_deg"]) <= 5 and 0 <= spec["yaw_deg"] < 360
+        assert spec["camera"] == list(default_camera(W, H, 55.0))  # no intrinsics given: 55 degrees
+        assert spec["exposure"] == src.exposure(spec["path"]) > 0
         img = src.load(spec, W, H)
         check_image(img)
+        assert img.max() < 1.0  # the highlight shoulder stays below 1
         lum.append(np.median(img @ np.array([0.2126, 0.7152, 0.0722], np.float32)))
-    assert 0.12 < np.median(lum) < 0.3, lum
+    # one exposure per panorama, bounded by its highlights: darker than a median of 0.18 for bright skies
+    assert 0.05 < np.median(lum) < 0.3, lum
     check_image(src.load(src.choose(rng), 40, 90), 40, 90)  # tall output, unresolved spec
 
 
-def test_panorama_wrap_exposure_and_clip(tmp_path):
+def test_panorama_wrap_exposure_and_shoulder(tmp_path):
     OpenEXR = pytest.importorskip("OpenEXR")
+    from shapenetcoco.sources.backgrounds.panoramas import exposure_of
+
     pw, ph = 64, 32
-    cols = np.broadcast_to(np.arange(pw, dtype=np.float32)[None, :] / 100.0, (ph, pw))
-    pano = np.stack([cols, np.full((ph, pw), 0.05, np.float32), np.full((ph, pw), 100.0, np.float32)], -1)
+    cols = np.broadcast_to(np.arange(pw, dtype=np.float32)[None, :] / 200.0, (ph, pw))  # below the knee
+    pano = np.stack([cols, np.full((ph, pw), 0.05, np.float32), np.full((ph, pw), 0.1, np.float32)], -1)
     OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": np.ascontiguousarray(pano)}).write(str(tmp_path / "p.exr"))
+    hot = np.zeros((ph, pw, 3), np.float32)
+    hot[..., 2] = 100.0
+    OpenEXR.File({"type": OpenEXR.scanlineimage}, {"RGB": hot}).write(str(tmp_path / "hot.exr"))
     src = BundledPanoramas(root=tmp_path)
-    # crop of 20 columns across the seam, unit scale: columns 54..63, 0..9
-    spec = {"kind": "panoramas", "path": "p.exr", "crop": [54.0, 6.0, 74.0, 16.0], "exposure": 1.0, "flip": False}
-    img = src.load(spec, 20, 10)
-    expect = (np.arange(54, 74) % pw) / 100.0
-    np.testing.assert_allclose(img[5, :, 0], expect, atol=1e-5)
-    np.testing.assert_allclose(img[..., 1], 0.05, atol=1e-6)
-    assert (img[..., 2] == 1.0).all()  # highlights clipped, then clamped to [0, 1]
-    flipped = src.load(dict(spec, flip=True), 20, 10)
-    np.testing.assert_array_equal(flipped, img[:, ::-1])
-    # exposure from the target median (luminance of the raw crop)
+    # looking along -X (yaw 180): the seam between columns 63 and 0 is the image's centre column
+    spec = {"kind": "panoramas", "path": "p.exr", "yaw_deg": 180.0, "pitch_deg": 0.0, "roll_deg": 0.0,
+            "exposure": 1.0, "camera": [20.0, 20.0, 19.5, 9.5]}
+    img = src.load(spec, 40, 20)
+    assert (img[:, :17, 0] > 0.25).all() and (img[:, 23:, 0] < 0.05).all()  # left of the seam: columns ~60
+    assert img[..., 0].min() >= 0.0 and img[..., 0].max() <= 0.315 + 1e-6  # no overshoot at the seam
+    np.testing.assert_allclose(img[..., 1], 0.05, atol=1e-6)  # below the knee: untouched
+    np.testing.assert_allclose(img[..., 2], 0.1, atol=1e-6)
+    # exposure is a plain multiplier
+    np.testing.assert_allclose(src.load(dict(spec, exposure=1.5), 40, 20), 1.5 * img, atol=1e-6)
+    # HDR values are compressed into [0, 1) by the shoulder, hue kept (R = G = 0)
+    out = src.load(dict(spec, path="hot.exr"), 40, 20)
+    t = (100.0 - 0.6) / 0.4
+    np.testing.assert_allclose(out[..., 2], 0.6 + 0.4 * t / (1 + t), atol=1e-5)
+    assert out.max() < 1.0 and (out[..., :2] == 0).all()
+    # the exposure rule, recorded at choose time
     spec2 = src.choose(np.random.default_rng(0), 16, 8)
-    assert 0.18 <= spec2["target_median"] <= 0.25 and spec2["exposure"] > 0
+    assert spec2["exposure"] == exposure_of(pano if spec2["path"] == "p.exr" else hot) > 0
     with pytest.raises(BackgroundError, match="does not exist"):
         src.load({"kind": "panoramas", "path": "none.exr"}, 8, 8)
     with pytest.raises(BackgroundError):
         src.load({"kind": "panoramas", "path": "../p.exr"}, 8, 8)
+    with pytest.raises(BackgroundError, match="older generator"):  # raw crops cannot be reproduced
+        src.load({"kind": "panoramas", "path": "p.exr", "crop": [0, 0, 16, 8], "exposure": 1.0, "flip": False}, 8, 8)
+    with pytest.raises(BackgroundError, match="camera"):
+        src.load(dict(spec, camera=[0, 20, 10, 10]), 8, 8)
 
 
 def test_load_photo_folder(photo_dir):

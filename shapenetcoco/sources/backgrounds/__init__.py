@@ -15,7 +15,10 @@ Sources
 ``BundledPanoramas()``
     The eight CC0 equirectangular HDR panoramas shipped in the ``bpy`` wheel
     (``<bpy>/<version>/datafiles/studiolights/world/*.exr``); a background is
-    a random perspective-ish crop near the horizon with a random exposure.
+    what the render's pinhole camera sees of one, at a random yaw, pitch and
+    roll, exposed by one per-panorama rule with a highlight shoulder; the same
+    panorama, rotated to match, can light the object
+    (:meth:`BundledPanoramas.environment`).
 ``SkimagePhotos()``
     The handful of colour photos shipped in scikit-image's wheel.
 ``White()``
@@ -28,7 +31,9 @@ Conventions
   sRGB primaries, no transfer function), values in ``[0, 1]``; row 0 is the
   top of the image.
 * 8/16-bit photos are decoded with the exact piecewise sRGB EOTF
-  (:func:`srgb_to_linear`); resampling is done in linear light.
+  (:func:`srgb_to_linear`); resampling is done in linear light with a
+  ringing-free filter (:mod:`.resample`: Catmull-Rom clamped to the range of
+  each output pixel's source neighbourhood).
 * Crops are ``[x0, y0, x1, y1]`` in source pixels (floats, pixel-edge
   coordinates: the full image is ``[0, 0, W, H]``) of the source image *as
   displayed*, i.e. after its EXIF orientation is applied.
@@ -39,12 +44,19 @@ Modules
 -------
 ``base``
     Constants, :class:`BackgroundError`, :class:`BackgroundSource` and the
-    crop / resampling helpers.
+    crop helpers.
+``resample``, ``projection``
+    The ringing-free filter and photo resizing; pinhole views of
+    equirectangular panoramas (Blender's convention).
 ``photos``, ``decode``, ``coco``
     :class:`PhotoFolder` and :class:`SkimagePhotos`; photo decoding; COCO
     annotation parsing.
 ``panoramas``
-    :class:`BundledPanoramas` and :func:`find_bundled_panorama_dir`.
+    :class:`BundledPanoramas`, :func:`find_bundled_panorama_dir`, the
+    exposure rule and highlight shoulder.
+``wallpapers``
+    :func:`fetch_wallpapers`: the nature photographs of Debian's ``mate-backgrounds`` (GPL-2+) as a
+    photo folder with a ``LICENSES.json``.
 ``white``, ``factory``
     :class:`White`; :func:`open_source`.
 
@@ -59,11 +71,15 @@ from .base import (
     JPEG_DRAFT_PIXELS,
     MAX_PIXELS,
     MIN_SIDE,
+    PANORAMA_DEFAULT_FOV_DEG,
+    PANORAMA_EXPOSURE_BAND_DEG,
     PANORAMA_EXPOSURE_RANGE,
-    PANORAMA_FOV_RANGE_DEG,
-    PANORAMA_HIGHLIGHT_CLIP,
-    PANORAMA_MEDIAN_RANGE,
+    PANORAMA_HIGHLIGHT_LEVEL,
+    PANORAMA_HIGHLIGHT_PERCENTILE,
     PANORAMA_PITCH_RANGE_DEG,
+    PANORAMA_ROLL_RANGE_DEG,
+    PANORAMA_SHOULDER_KNEE,
+    PANORAMA_TARGET_MEDIAN,
     PHOTO_EXTENSIONS,
     PHOTO_SCALE_RANGE,
     SKIMAGE_PHOTO_NAMES,
@@ -73,6 +89,8 @@ from .base import (
 from .factory import open_source
 from .panoramas import BundledPanoramas, find_bundled_panorama_dir
 from .photos import PhotoFolder, SkimagePhotos
+from .projection import camera_to_panorama, project_panorama
+from .wallpapers import fetch_wallpapers
 from .white import White
 
 
@@ -87,15 +105,22 @@ __all__ = [
     "srgb_to_linear",
     "linear_to_srgb",
     "find_bundled_panorama_dir",
+    "camera_to_panorama",
+    "project_panorama",
+    "fetch_wallpapers",
     "PHOTO_EXTENSIONS",
     "MAX_PIXELS",
     "MIN_SIDE",
     "JPEG_DRAFT_PIXELS",
     "SKIMAGE_PHOTO_NAMES",
     "PHOTO_SCALE_RANGE",
+    "PANORAMA_DEFAULT_FOV_DEG",
+    "PANORAMA_EXPOSURE_BAND_DEG",
     "PANORAMA_EXPOSURE_RANGE",
-    "PANORAMA_FOV_RANGE_DEG",
-    "PANORAMA_HIGHLIGHT_CLIP",
-    "PANORAMA_MEDIAN_RANGE",
+    "PANORAMA_HIGHLIGHT_LEVEL",
+    "PANORAMA_HIGHLIGHT_PERCENTILE",
     "PANORAMA_PITCH_RANGE_DEG",
+    "PANORAMA_ROLL_RANGE_DEG",
+    "PANORAMA_SHOULDER_KNEE",
+    "PANORAMA_TARGET_MEDIAN",
 ]

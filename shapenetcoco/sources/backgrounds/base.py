@@ -1,5 +1,6 @@
 """Shared pieces of the background sources: constants, the error type, the
-:class:`BackgroundSource` interface and the crop / resampling helpers.
+:class:`BackgroundSource` interface and the crop helpers (the resampling
+filter is :mod:`.resample`).
 
 Crops are ``[x0, y0, x1, y1]`` in source pixels (floats, pixel-edge
 coordinates: the full image is ``[0, 0, W, H]``); images are ``(height,
@@ -39,17 +40,35 @@ MIN_SIDE = 32
 #: output's aspect ratio, drawn uniformly in this range.
 PHOTO_SCALE_RANGE = (0.6, 1.0)
 
-#: Panorama crops: horizontal field of view in degrees, uniform in this range.
-PANORAMA_FOV_RANGE_DEG = (60.0, 100.0)
-#: Panorama crops: pitch of the crop centre above the horizon, degrees.
+#: Panorama views: pitch of the optical axis above the horizon, degrees, uniform.
 PANORAMA_PITCH_RANGE_DEG = (-10.0, 15.0)
-#: Panorama exposure: target median linear luminance of the crop.
-PANORAMA_MEDIAN_RANGE = (0.18, 0.25)
-#: Panorama exposure multiplier is clamped to this range (guards black crops).
+#: Panorama views: roll about the optical axis, degrees, uniform.
+PANORAMA_ROLL_RANGE_DEG = (-5.0, 5.0)
+#: Panorama views: horizontal field of view (degrees) of the default camera,
+#: used when :meth:`~BackgroundSource.choose` gets no intrinsics.
+PANORAMA_DEFAULT_FOV_DEG = 55.0
+
+# Panorama exposure (one rule, see ``panoramas``): exposure =
+# min(TARGET_MEDIAN / median, HIGHLIGHT_LEVEL / percentile(HIGHLIGHT_PERCENTILE))
+# of the luminance over the elevation band, clamped to EXPOSURE_RANGE; then the
+# highlight shoulder above SHOULDER_KNEE.
+
+#: Panorama exposure: elevation band (degrees, low, high) that the statistics
+#: cover, weighted by solid angle: what views with pitch in
+#: :data:`PANORAMA_PITCH_RANGE_DEG` and ~45 degree vertical fields of view see.
+PANORAMA_EXPOSURE_BAND_DEG = (-35.0, 40.0)
+#: Panorama exposure: the band's median linear luminance (Rec.709) is exposed
+#: to this value unless the highlight bound is lower.
+PANORAMA_TARGET_MEDIAN = 0.18
+#: Panorama exposure: this percentile of the band's luminance ...
+PANORAMA_HIGHLIGHT_PERCENTILE = 98.0
+#: ... is exposed to at most this linear value (the shoulder then maps 4.0 to 0.958, sRGB 250).
+PANORAMA_HIGHLIGHT_LEVEL = 4.0
+#: Panorama exposure multiplier is clamped to this range (guards black panoramas).
 PANORAMA_EXPOSURE_RANGE = (1.0 / 256.0, 256.0)
-#: Panorama highlights are clipped to this linear value *before* resampling
-#: (so the sun does not ring or bleed), then the result is clamped to [0, 1].
-PANORAMA_HIGHLIGHT_CLIP = 4.0
+#: Panorama highlight shoulder: below this linear value (of a pixel's largest
+#: channel) the exposed radiance is kept; above, it is compressed smoothly into [knee, 1).
+PANORAMA_SHOULDER_KNEE = 0.6
 
 #: Colour photos shipped in ``skimage/data`` used by :class:`SkimagePhotos`.
 SKIMAGE_PHOTO_NAMES = (
@@ -62,8 +81,9 @@ SKIMAGE_PHOTO_NAMES = (
     "rocket.jpg",
 )
 
-# Lanczos (a=3) support, in output pixels, used for the crop margin.
-_FILTER_SUPPORT = 3.0
+# Support radius of the resampling filter (Catmull-Rom: 2), in output pixels,
+# used for the crop margin.
+_FILTER_SUPPORT = 2.0
 
 
 class BackgroundError(ValueError):
@@ -120,23 +140,6 @@ def _aspect_crop(img_w: float, img_h: float, out_w: int, out_h: int, scale: floa
     return [float(x0), float(y0), float(x0 + cw), float(y0 + ch)]
 
 
-def _resize_channels(region: np.ndarray, box: Sequence[float], width: int, height: int) -> np.ndarray:
-    """Resample a float region with Lanczos.
-
-    ``region``: ``(h, w, c)`` float32; ``box``: ``(x0, y0, x1, y1)`` in region
-    pixel-edge coordinates.  Returns ``(height, width, c)`` float32.
-    """
-    from PIL import Image
-
-    region = np.ascontiguousarray(region, dtype=np.float32)
-    out = np.empty((height, width, region.shape[2]), dtype=np.float32)
-    box = tuple(float(b) for b in box)
-    for c in range(region.shape[2]):
-        im = Image.fromarray(np.ascontiguousarray(region[:, :, c]))  # float32 2-D -> mode "F"
-        out[:, :, c] = np.asarray(im.resize((width, height), Image.Resampling.LANCZOS, box=box), dtype=np.float32)
-    return out
-
-
 def _margin(crop_w: float, crop_h: float, width: int, height: int) -> int:
     """Source-pixel margin covering the resampling filter's support."""
     s = max(1.0, crop_w / width, crop_h / height)
@@ -174,18 +177,23 @@ class BackgroundSource(abc.ABC):
         return int(self.describe()["n_images"])
 
     @abc.abstractmethod
-    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None) -> dict:
+    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None,
+               intrinsics: Any = None) -> dict:
         """Draw a background spec (a JSON-able dict).
 
         The random draws (their number and order) depend only on the source,
-        never on the files' contents or on ``width``/``height``, so the spec
-        sequence is a deterministic function of ``rng``'s state.  The spec
-        holds ``kind``, ``path`` (relative to :attr:`root`) and the random
-        parameters; when the output size ``width x height`` (pixels) is given,
-        it is also resolved to a concrete ``crop`` ``[x0, y0, x1, y1]`` in
-        source pixels (and ``exposure`` for panoramas), which :meth:`load`
-        then uses verbatim.  Without the size, :meth:`load` resolves the same
-        parameters for the size it is given.
+        never on the files' contents, on ``width``/``height`` or on
+        ``intrinsics``, so the spec sequence is a deterministic function of
+        ``rng``'s state.  The spec holds ``kind``, ``path`` (relative to
+        :attr:`root`) and the random parameters; when the output size
+        ``width x height`` (pixels) is given, it is also resolved to what
+        :meth:`load` then uses verbatim (a photo's ``crop`` ``[x0, y0, x1,
+        y1]`` in source pixels, a panorama's ``camera``).  Without the size,
+        :meth:`load` resolves the same parameters for the size it is given.
+
+        ``intrinsics``: the render camera, an object with ``fx fy cx cy``
+        (pixels, e.g. :class:`shapenetcoco.cameras.Intrinsics`) or None.
+        Panoramas are projected through it; other sources ignore it.
         """
         ...
 
@@ -198,26 +206,34 @@ class BackgroundSource(abc.ABC):
         """
         ...
 
+    def load_warnings(self, spec: Mapping[str, Any], width: int, height: int) -> list[str]:
+        """Warnings about a spec that loads (e.g. a photo upscaled to the output); none by default."""
+        return []
+
     def choose_loaded(
-        self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20
+        self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20, *, intrinsics: Any = None
     ) -> tuple[dict, np.ndarray, list[str]]:
         """Choose and load, skipping unusable images.
 
-        Draws specs with :meth:`choose` (resolved for ``width x height``)
-        until one loads; every failure adds a warning string.  Deterministic
-        given ``rng``'s state.  Returns ``(spec, image, warnings)`` with
-        ``image`` of shape ``(height, width, 3)`` float32 linear RGB in
-        [0, 1].  Raises :class:`BackgroundError` if ``max_tries`` attempts
+        Draws specs with :meth:`choose` (resolved for ``width x height`` and
+        ``intrinsics``, passed through) until one loads; every failure adds a
+        warning string, and so does what :meth:`load_warnings` reports about
+        the one that loads.  Deterministic given ``rng``'s state.  Returns
+        ``(spec, image, warnings)`` with ``image`` of shape ``(height, width,
+        3)`` float32 linear RGB in [0, 1], equal to ``load(spec, width,
+        height)``.  Raises :class:`BackgroundError` if ``max_tries`` attempts
         all fail.
         """
         width, height = _check_size(width, height)
         problems: list[str] = []
         for _ in range(max(1, int(max_tries))):
-            spec = self.choose(rng, width, height)
+            spec = self.choose(rng, width, height, intrinsics=intrinsics)
             try:
-                return spec, self.load(spec, width, height), problems
+                image = self.load(spec, width, height)
             except BackgroundError as exc:
                 problems.append(f"skipped background {spec.get('path', spec.get('kind'))!r}: {exc}")
+                continue
+            return spec, image, problems + list(self.load_warnings(spec, width, height))
         raise BackgroundError(
             f"no usable background from {self.kind} source {self.root} after {len(problems)} tries; "
             f"last error: {problems[-1]}"

@@ -1,8 +1,47 @@
-"""HDR panorama backgrounds: :class:`BundledPanoramas` (random crops of the
+"""HDR panorama backgrounds: :class:`BundledPanoramas` (pinhole views of the
 CC0 equirectangular panoramas shipped with ``bpy``) and
 :func:`find_bundled_panorama_dir`.  ``bpy`` is located with
 :func:`importlib.util.find_spec`, never imported; EXRs are read with
 :mod:`shapenetcoco.io.exr`.
+
+A background is what a pinhole camera (the render's intrinsics) sees of the
+panorama, projected with :func:`.projection.project_panorama` (Blender's
+equirectangular convention, ringing-free filter), so that Blender can light
+the object with the same panorama, rotated to match
+(:meth:`BundledPanoramas.environment`).
+
+Exposure (one rule)
+-------------------
+Per panorama (not per view, so it is known before any image is made, and is
+the world strength the renderer lights the object with), from the Rec.709
+luminance ``L`` of the panorama's pixels with elevations in
+:data:`~.base.PANORAMA_EXPOSURE_BAND_DEG`, weighted by solid angle
+(``cos(elevation)``)::
+
+    exposure = min(TARGET_MEDIAN / median(L), HIGHLIGHT_LEVEL / percentile(L, HIGHLIGHT_PERCENTILE))
+
+clamped to :data:`~.base.PANORAMA_EXPOSURE_RANGE` (constants
+``PANORAMA_*`` in :mod:`.base`: 0.18, 4.0, the 98th percentile).  A scene
+whose median is dark but whose sky or lamps are bright (night, studio) is
+brightened only until its brightest 2 % reach 4.0, instead of until the
+median is mid-grey; a scene with a bright sky is darkened until the sky fits.
+
+The exposed radiance ``x = exposure * pano`` is then mapped into [0, 1) by a
+hue-preserving highlight shoulder on each pixel's largest channel ``m``:
+``m' = m`` up to the knee ``k`` (:data:`~.base.PANORAMA_SHOULDER_KNEE`, 0.6),
+above it ``m' = k + (1 - k) t / (1 + t)`` with ``t = (m - k) / (1 - k)``
+(continuous with slope 1 at the knee, ``m' -> 1`` as ``m -> inf``); the pixel
+is scaled by ``m' / m``.  A channel reaches the 8-bit code 255 only where the
+pixel's largest channel exceeds about 36 after exposure (the sun's disc, a
+bare lamp); a 98th-percentile highlight (4.0) lands at code 250, and a bright
+blue sky stays blue instead of turning white.  The shoulder applies to the
+background image only; the renderer lights with ``exposure * pano``.
+
+Measured on the eight bundled panoramas (96 random views at 160x120 through
+the original camera scaled down, f = 154.3 px; tests/test_background_projection.py):
+no pixel at sRGB (255, 255, 255); median luminance per panorama city 0.17,
+courtyard 0.16, forest 0.08, interior 0.13, night 0.10, studio 0.10,
+sunrise 0.22, sunset 0.17; exposures 0.42 (courtyard) to 15.7 (studio).
 """
 
 from __future__ import annotations
@@ -14,25 +53,28 @@ import os
 import re
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
 from ...colour import LUMA
 from .base import (
+    PANORAMA_DEFAULT_FOV_DEG,
+    PANORAMA_EXPOSURE_BAND_DEG,
     PANORAMA_EXPOSURE_RANGE,
-    PANORAMA_FOV_RANGE_DEG,
-    PANORAMA_HIGHLIGHT_CLIP,
-    PANORAMA_MEDIAN_RANGE,
+    PANORAMA_HIGHLIGHT_LEVEL,
+    PANORAMA_HIGHLIGHT_PERCENTILE,
     PANORAMA_PITCH_RANGE_DEG,
+    PANORAMA_ROLL_RANGE_DEG,
+    PANORAMA_SHOULDER_KNEE,
+    PANORAMA_TARGET_MEDIAN,
     BackgroundError,
     BackgroundSource,
     _check_kind,
     _check_size,
-    _margin,
-    _resize_channels,
     _safe_relpath,
 )
+from .projection import camera_to_panorama, default_camera, project_panorama
 
 
 def _version_key(p: str) -> tuple:
@@ -103,38 +145,95 @@ def _read_panorama(path: str) -> np.ndarray:
     return rgb
 
 
-def _wrap_region(pano: np.ndarray, x0: int, x1: int, y0: int, y1: int) -> np.ndarray:
-    """Rows ``y0:y1`` (clamped) and columns ``x0:x1`` (wrapping) of a panorama."""
-    h, w = pano.shape[:2]
-    y0, y1 = max(0, y0), min(h, y1)
-    cols = np.arange(x0, x1) % w
-    return pano[y0:y1][:, cols]
+def _weighted_percentiles(values: np.ndarray, weights: np.ndarray, qs) -> list[float]:
+    """Percentiles ``qs`` (0-100) of ``values`` (any shape) under ``weights`` (broadcastable)."""
+    v = values.ravel()
+    w = np.broadcast_to(weights, values.shape).ravel()
+    order = np.argsort(v, kind="stable")
+    v, c = v[order], np.cumsum(w[order], dtype=np.float64)
+    return [float(v[min(int(np.searchsorted(c, q / 100.0 * c[-1])), v.size - 1)]) for q in qs]
+
+
+def exposure_of(pano: np.ndarray) -> float:
+    """The exposure rule of the module docstring for a ``(H, W, 3)`` linear panorama (a multiplier)."""
+    h = pano.shape[0]
+    elevation = 90.0 - (np.arange(h) + 0.5) * 180.0 / h  # row centres, degrees
+    lo, hi = PANORAMA_EXPOSURE_BAND_DEG
+    band = (elevation >= lo) & (elevation <= hi)
+    if not band.any():
+        band[:] = True
+    lum = pano[band] @ LUMA
+    weight = np.cos(np.radians(elevation[band]))[:, None]
+    median, high = _weighted_percentiles(lum, weight, (50.0, PANORAMA_HIGHLIGHT_PERCENTILE))
+    tiny = 1e-12
+    exposure = min(PANORAMA_TARGET_MEDIAN / max(median, tiny), PANORAMA_HIGHLIGHT_LEVEL / max(high, tiny))
+    return float(min(max(exposure, PANORAMA_EXPOSURE_RANGE[0]), PANORAMA_EXPOSURE_RANGE[1]))
+
+
+@lru_cache(maxsize=16)
+def _cached_exposure(path: str) -> float:
+    return exposure_of(_read_panorama(path))
+
+
+def highlight_shoulder(rgb: np.ndarray, knee: float = PANORAMA_SHOULDER_KNEE) -> np.ndarray:
+    """Map exposed linear radiance ``(..., 3)`` (>= 0, any size) into [0, 1), hue-preserving.
+
+    Module docstring: on each pixel's largest channel ``m``, identity up to
+    ``knee``, then ``knee + (1 - knee) t / (1 + t)`` with ``t = (m - knee) /
+    (1 - knee)``; all channels scaled by ``m' / m``.  Returns float32, same shape.
+    """
+    rgb = np.maximum(np.asarray(rgb, dtype=np.float32), 0.0)
+    m = rgb.max(axis=-1, keepdims=True)
+    t = np.maximum(m - knee, 0.0) / np.float32(1.0 - knee)
+    compressed = knee + (1.0 - knee) * t / (1.0 + t)
+    scale = np.where(m > knee, compressed / np.maximum(m, np.float32(1e-30)), np.float32(1.0))
+    return (rgb * scale).astype(np.float32, copy=False)
 
 
 #: How dataset.json names the panorama folder of the bpy wheel (reopened from this installation).
 BUNDLED_NAME = "bpy:datafiles/studiolights/world"
 
+#: Keys of the panorama specs of generators before the pinhole projection (raw crops).
+_LEGACY_KEYS = ("crop", "flip", "fov_deg", "target_median")
+
+
+def _numbers(spec: Mapping[str, Any], key: str, n: int | None = None, default=None):
+    value = spec.get(key, default)
+    try:
+        out = [float(t) for t in value] if n is not None else float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key!r} must be {'a list of %d numbers' % n if n else 'a number'}, got {value!r}") from None
+    if n is not None and len(out) != n:
+        raise ValueError(f"{key!r} must be a list of {n} numbers, got {value!r}")
+    if not all(math.isfinite(t) for t in (out if n is not None else [out])):
+        raise ValueError(f"{key!r} must be finite, got {value!r}")
+    return out
+
 
 class BundledPanoramas(BackgroundSource):
-    """Random crops of the CC0 HDR panoramas shipped with ``bpy``.
+    """Pinhole views of the CC0 HDR panoramas shipped with ``bpy``.
 
     ``city, courtyard, forest, interior, night, studio, sunrise, sunset``
-    (Poly Haven, 1024x512 equirectangular, linear float).  A background is a
-    rectangular crop of the equirectangular image standing in for a
-    perspective view: random yaw (horizontal offset, wrapping around),
-    horizontal field of view ``fov_deg`` in 60-100 degrees (crop width
-    ``fov/360 * W``), crop centre ``pitch_deg`` in -10..15 degrees above the
-    horizon, the output's aspect ratio (the crop is shrunk if it would be
-    taller than the panorama), random horizontal flip.  Exposure scales the
-    median linear luminance (Rec.709) of the crop to ``target_median`` in
-    0.18-0.25; highlights are clipped at :data:`PANORAMA_HIGHLIGHT_CLIP`
-    before resampling and the result is clamped to [0, 1].
+    (Poly Haven, 1024x512 equirectangular, linear float).  A background is
+    the panorama as the render camera sees it (:mod:`.projection`): random
+    yaw (uniform over 360 degrees), pitch in
+    :data:`~.base.PANORAMA_PITCH_RANGE_DEG` (-10..15), roll in
+    :data:`~.base.PANORAMA_ROLL_RANGE_DEG` (-5..5), the camera's intrinsics;
+    no flip or crop (the panorama also lights the object, which a mirrored
+    or cropped panorama could not do consistently).  Exposure and highlight
+    shoulder: module docstring.
 
     Specs: ``{"kind": "panoramas", "path", "yaw_deg", "pitch_deg",
-    "fov_deg", "target_median", "flip"}`` plus, when :meth:`choose` is given
-    the output size, ``"image_size"``, ``"crop": [x0, y0, x1, y1]``
-    (panorama pixels; ``0 <= x0 < W``, ``x1`` may exceed ``W``: columns
-    wrap) and ``"exposure"`` (linear multiplier).
+    "roll_deg", "exposure", "camera"}``: angles in degrees
+    (:func:`.projection.camera_to_panorama`), ``exposure`` the linear
+    multiplier of the panorama's radiance (also the world strength to light
+    with; present whenever the file is readable), ``camera`` ``[fx, fy, cx,
+    cy]`` in output pixels (present when :meth:`choose` is given intrinsics
+    or the output size, and then used verbatim by :meth:`load`, so load the
+    spec at that size; without it :meth:`load` uses the default camera,
+    :data:`~.base.PANORAMA_DEFAULT_FOV_DEG` horizontally, for its size).
+    Specs of older generators (raw crops: ``crop``, ``flip``, ``fov_deg``)
+    are refused with a message saying so.
 
     Parameters
     ----------
@@ -165,88 +264,87 @@ class BundledPanoramas(BackgroundSource):
         root = BUNDLED_NAME if bundled else str(self.root)
         return {"kind": self.kind, "root": root, "n_images": len(self.files), "names": list(self.files)}
 
-    def _pano(self, spec: Mapping[str, Any]) -> tuple[Path, np.ndarray]:
+    def _path(self, spec: Mapping[str, Any]) -> Path:
         path = _safe_relpath(spec, self.root)
         if not path.is_file():
             raise BackgroundError(f"HDR panorama {path} does not exist")
-        return path, _read_panorama(str(path))
+        return path
 
-    @staticmethod
-    def _crop(pano_w: int, pano_h: int, width: int, height: int, yaw: float, pitch: float, fov: float):
-        cw = fov / 360.0 * pano_w
-        ch = cw * height / width
-        if ch > pano_h:  # very tall output: shrink the field of view
-            cw, ch = cw * pano_h / ch, float(pano_h)
-        cy = pano_h / 2.0 - pitch / 180.0 * pano_h
-        y0 = min(max(cy - ch / 2.0, 0.0), pano_h - ch)
-        x0 = (yaw / 360.0 * pano_w) % pano_w
-        return [float(x0), float(y0), float(x0 + cw), float(y0 + ch)]
+    def exposure(self, name: str) -> float:
+        """The exposure (linear multiplier) of panorama ``name`` (cached per file)."""
+        return _cached_exposure(str(self._path({"path": name})))
 
-    @staticmethod
-    def _exposure(pano: np.ndarray, crop: Sequence[float], target: float) -> float:
-        x0, y0, x1, y1 = crop
-        region = _wrap_region(pano, int(math.floor(x0)), int(math.ceil(x1)), int(math.floor(y0)), int(math.ceil(y1)))
-        med = float(np.median(region @ LUMA)) if region.size else 0.0
-        lo, hi = PANORAMA_EXPOSURE_RANGE
-        return float(min(max(target / max(med, 1e-12), lo), hi))
-
-    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None) -> dict:
+    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None,
+               intrinsics: Any = None) -> dict:
         idx = int(rng.integers(len(self.files)))
         yaw = float(rng.uniform(0.0, 360.0))
         pitch = float(rng.uniform(*PANORAMA_PITCH_RANGE_DEG))
-        fov = float(rng.uniform(*PANORAMA_FOV_RANGE_DEG))
-        target = float(rng.uniform(*PANORAMA_MEDIAN_RANGE))
-        flip = bool(rng.random() < 0.5)
-        spec = {
-            "kind": self.kind, "path": self.files[idx], "yaw_deg": yaw, "pitch_deg": pitch,
-            "fov_deg": fov, "target_median": target, "flip": flip,
-        }
-        if width is not None and height is not None:
-            w, h = _check_size(width, height)
-            try:
-                _, pano = self._pano(spec)
-            except BackgroundError:
-                return spec  # load() will report it
-            ph, pw = pano.shape[:2]
-            crop = self._crop(pw, ph, w, h, yaw, pitch, fov)
-            spec.update(image_size=[pw, ph], crop=crop, exposure=self._exposure(pano, crop, target))
+        roll = float(rng.uniform(*PANORAMA_ROLL_RANGE_DEG))
+        spec: dict = {"kind": self.kind, "path": self.files[idx], "yaw_deg": yaw, "pitch_deg": pitch,
+                      "roll_deg": roll}
+        try:
+            spec["exposure"] = self.exposure(self.files[idx])
+        except BackgroundError:
+            pass  # load() will report it
+        if intrinsics is not None:
+            spec["camera"] = [float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy)]
+        elif width is not None and height is not None:
+            spec["camera"] = list(default_camera(*_check_size(width, height), PANORAMA_DEFAULT_FOV_DEG))
         return spec
 
-    def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
-        """Crop, expose, clip, resize (Lanczos) and flip a panorama.
+    @staticmethod
+    def camera_to_panorama(spec: Mapping[str, Any]) -> np.ndarray:
+        """``(3, 3)`` float64 rotation from OpenCV camera directions to the panorama's
+        frame for ``spec`` (:func:`.projection.camera_to_panorama` of its angles)."""
+        try:
+            angles = [_numbers(spec, k, default=0.0) for k in ("yaw_deg", "pitch_deg", "roll_deg")]
+        except ValueError as exc:
+            raise BackgroundError(f"bad panorama background spec: {exc}") from None
+        return camera_to_panorama(*angles)
 
-        Returns ``(height, width, 3)`` float32 linear RGB in [0, 1].
+    def environment(self, spec: Mapping[str, Any], world_to_camera) -> dict:
+        """The job's ``environment`` that lights the object with this view's panorama.
+
+        ``world_to_camera``: the view's OpenCV world-to-camera transform,
+        ``(4, 4)`` or its ``(3, 3)`` rotation.  Returns ``{"path": absolute
+        EXR path, "rotation": camera_to_panorama @ R_world_to_camera (3x3
+        list: panorama direction of a world direction), "strength":
+        exposure}``, so the world seen behind the object is the background.
+        """
+        _check_kind(spec, self.kind)
+        path = self._path(spec)
+        rotation = self.camera_to_panorama(spec) @ np.asarray(world_to_camera, dtype=np.float64)[:3, :3]
+        strength = float(spec["exposure"]) if spec.get("exposure") is not None else _cached_exposure(str(path))
+        return {"path": str(path), "rotation": rotation.tolist(), "strength": strength}
+
+    def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
+        """Project, expose and shoulder a panorama.
+
+        Returns ``(height, width, 3)`` float32 linear RGB in [0, 1).
         """
         _check_kind(spec, self.kind)
         width, height = _check_size(width, height)
-        path, pano = self._pano(spec)
-        ph, pw = pano.shape[:2]
+        path = self._path(spec)
+        legacy = [k for k in _LEGACY_KEYS if k in spec]
+        if legacy and "camera" not in spec:
+            raise BackgroundError(
+                f"background spec for HDR panorama {path} has {legacy}: it was recorded by an older generator "
+                "(raw crops of the panorama), which this version cannot reproduce; regenerate the dataset"
+            )
+        pano = _read_panorama(str(path))
         try:
-            if spec.get("crop") is not None:
-                crop = [float(t) for t in spec["crop"]]
-                if len(crop) != 4:
-                    raise ValueError("crop needs 4 numbers")
+            R = self.camera_to_panorama(spec)
+            if spec.get("camera") is not None:
+                fx, fy, cx, cy = _numbers(spec, "camera", 4)
             else:
-                crop = self._crop(pw, ph, width, height, float(spec.get("yaw_deg", 0.0)),
-                                  float(spec.get("pitch_deg", 0.0)), float(spec.get("fov_deg", 80.0)))
-            x0, y0, x1, y1 = crop
-            if not (all(math.isfinite(t) for t in crop) and x1 > x0 and y1 > y0 and x1 - x0 <= pw
-                    and y0 >= -1e-6 and y1 <= ph + 1e-6):
-                raise ValueError(f"crop {crop} does not fit the {pw}x{ph} panorama")
-            if spec.get("exposure") is not None:
-                exposure = float(spec["exposure"])
-            else:
-                exposure = self._exposure(pano, crop, float(spec.get("target_median", 0.2)))
-            if not (math.isfinite(exposure) and exposure > 0):
-                raise ValueError(f"bad exposure {exposure!r}")
-        except (TypeError, ValueError) as exc:
+                fx, fy, cx, cy = default_camera(width, height, PANORAMA_DEFAULT_FOV_DEG)
+            if not (fx > 0 and fy > 0):
+                raise ValueError(f"camera focal lengths must be positive, got {spec.get('camera')!r}")
+            exposure = _numbers(spec, "exposure") if spec.get("exposure") is not None else _cached_exposure(str(path))
+            if not exposure > 0:
+                raise ValueError(f"exposure must be positive, got {exposure!r}")
+        except (ValueError, BackgroundError) as exc:
             raise BackgroundError(f"bad background spec for HDR panorama {path}: {exc}") from None
-        m = _margin(x1 - x0, y1 - y0, width, height)
-        bx0, by0 = int(math.floor(x0)) - m, max(0, int(math.floor(y0)) - m)
-        bx1, by1 = int(math.ceil(x1)) + m, min(ph, int(math.ceil(y1)) + m)
-        region = _wrap_region(pano, bx0, bx1, by0, by1) * np.float32(exposure)
-        np.clip(region, 0.0, PANORAMA_HIGHLIGHT_CLIP, out=region)
-        out = _resize_channels(region, (x0 - bx0, y0 - by0, x1 - bx0, y1 - by0), width, height)
-        if spec.get("flip"):
-            out = out[:, ::-1]
-        return np.ascontiguousarray(np.clip(out, 0.0, 1.0), dtype=np.float32)
+        out = project_panorama(pano, fx, fy, cx, cy, width, height, R)
+        out *= np.float32(exposure)
+        return np.ascontiguousarray(np.clip(highlight_shoulder(out), 0.0, 1.0), dtype=np.float32)

@@ -3,13 +3,20 @@ COCO-filtered) and :class:`SkimagePhotos` (the photos in scikit-image's wheel).
 
 Images are loaded as ``(height, width, 3)`` float32 linear RGB in [0, 1];
 8/16-bit photos are decoded with the exact sRGB EOTF and resampled in linear
-light.  ``skimage`` is located with :func:`importlib.util.find_spec`, never
-imported.
+light, in one step, with the ringing-free filter of :mod:`.resample` (no
+output pixel outside the min/max of its source neighbourhood; nothing clipped
+before filtering).  Crops smaller than the output are upscaled (once), and
+:meth:`~.base.BackgroundSource.choose_loaded` warns about it.  A folder may
+hold a ``LICENSES.json`` (``{relative path: licence}``, as
+:func:`.wallpapers.fetch_wallpapers` writes): :meth:`PhotoFolder.describe`
+then summarises the licences of the photos it uses.  ``skimage`` is located
+with :func:`importlib.util.find_spec`, never imported.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 import os
 import warnings
@@ -28,11 +35,14 @@ from .base import (
     _check_kind,
     _check_size,
     _margin,
-    _resize_channels,
     _safe_relpath,
 )
 from .coco import _load_coco
 from .decode import _linear_block_reduce, _open_photo
+from .resample import resize_box
+
+#: File in a photo folder mapping photo paths (relative, POSIX) to their licence.
+LICENSES_FILE = "LICENSES.json"
 
 
 def _scan_photos(root: Path) -> list[str]:
@@ -106,6 +116,11 @@ class PhotoFolder(BackgroundSource):
     source pixels).  The crop has the output's aspect ratio, a side of
     ``scale`` (0.6-1.0) times the largest such crop, and position ``(u, v)``
     in [0, 1] of the slack.
+
+    When the folder holds a ``LICENSES.json`` (``{"relative/path.jpg":
+    "CC-BY-SA-3.0", ...}``), :meth:`describe` adds ``"licences"``: the
+    number of used photos per licence (``"unknown"`` for photos it does not
+    list), so the dataset records them.
     """
 
     kind = "photos"
@@ -192,10 +207,32 @@ class PhotoFolder(BackgroundSource):
                 n_excluded=self._stats.get("n_excluded", 0),
                 n_unlisted=self._stats.get("n_unlisted", 0),
             )
+        licences = self._licences(files)
+        if licences is not None:
+            d["licences"] = licences
         return d
 
+    def _licences(self, files: Sequence[str]) -> dict[str, int] | None:
+        """``{licence: number of photos}`` from the folder's ``LICENSES.json``, or None without one."""
+        path = self.root / LICENSES_FILE
+        if not path.is_file():
+            return None
+        try:
+            table = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise BackgroundError(f"cannot read the licence table {path}: {exc}") from None
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            raise BackgroundError(f"licence table {path} must be a JSON object of relative path -> licence name")
+        counts: dict[str, int] = {}
+        for rel in files:
+            name = table.get(rel, "unknown")
+            counts[name] = counts.get(name, 0) + 1
+        return dict(sorted(counts.items()))
+
     # -- choose / load --------------------------------------------------------
-    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None) -> dict:
+    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None,
+               intrinsics: Any = None) -> dict:
+        """See :meth:`.BackgroundSource.choose`; ``intrinsics`` is ignored (a photo is not a view)."""
         files = self._scan()
         idx = int(rng.integers(len(files)))
         scale = float(rng.uniform(*PHOTO_SCALE_RANGE))
@@ -230,7 +267,7 @@ class PhotoFolder(BackgroundSource):
         return (h, w) if orientation in (5, 6, 7, 8) else (w, h)
 
     def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
-        """Crop, resize (Lanczos, in linear light) and flip a photo.
+        """Crop, resize (ringing-free, in linear light) and flip a photo.
 
         Returns ``(height, width, 3)`` float32 linear RGB in [0, 1].  Grey,
         palette, alpha (over white), CMYK, 16-bit and EXIF-rotated photos are
@@ -271,12 +308,27 @@ class PhotoFolder(BackgroundSource):
         except Exception as exc:
             raise BackgroundError(f"background image {path} cannot be decoded: {type(exc).__name__}: {exc}") from None
         box = ((x0 - bx0) / k, (y0 - by0) / k, (x1 - bx0) / k, (y1 - by0) / k)
-        out = _resize_channels(lin, box, width, height)
+        out = resize_box(lin, box, width, height)
         if out.shape[2] == 1:
             out = np.repeat(out, 3, axis=2)
         if spec.get("flip"):
             out = out[:, ::-1]
         return np.ascontiguousarray(np.clip(out, 0.0, 1.0), dtype=np.float32)
+
+
+    def load_warnings(self, spec: Mapping[str, Any], width: int, height: int) -> list[str]:
+        """A warning when the photo's crop is smaller than the output (it is upscaled)."""
+        try:
+            x0, y0, x1, y1 = (float(t) for t in spec["crop"])
+            factor = max(width / (x1 - x0), height / (y1 - y0))
+        except (KeyError, TypeError, ValueError, ZeroDivisionError):
+            return []
+        if not factor > 1.0 + 1e-9:
+            return []
+        size = spec.get("image_size")
+        whole = f"{size[0]}x{size[1]}" if isinstance(size, (list, tuple)) and len(size) == 2 else "?"
+        return [f"background photo {spec.get('path')!r} is {whole} (crop {x1 - x0:.0f}x{y1 - y0:.0f}), "
+                f"upscaled by {factor:.2f}x to {width}x{height}"]
 
 
 def _find_skimage_data() -> Path:

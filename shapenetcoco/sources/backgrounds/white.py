@@ -22,7 +22,8 @@ class White(BackgroundSource):
     def __len__(self) -> int:
         return 1
 
-    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None) -> dict:
+    def choose(self, rng: np.random.Generator, width: int | None = None, height: int | None = None,
+               intrinsics: Any = None) -> dict:
         return {"kind": self.kind}
 
     def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
