@@ -98,14 +98,26 @@ def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
 
 
 def source_record(item: MeshItem) -> str | dict:
-    """The manifest's ``source``: the mesh file (``--meshes``), ``{"kind": "shapenet", "path",
-    "root", "version"}`` (``--shapenet``), or ``{"procedural": [category, index, seed]}``."""
+    """The manifest's ``source``: ``{"kind": "meshes", "root", "path", "up", "front"}``
+    (``--meshes``), ``{"kind": "shapenet", "root", "path", "version"}`` (``--shapenet``), or
+    ``{"procedural": [category, index, seed]}``. ``root`` is the folder as given on the command
+    line and ``path`` the mesh file below it (POSIX), so no record names this machine's
+    folders; ``up``/``front`` are the file's axes, rotated into ShapeNet's frame when prepared.
+    An item without ``given`` (made by hand) records its absolute path, as datasets before did."""
     if item.procedural is not None:
         return {"procedural": list(item.procedural)}
-    path = os.path.realpath(item.path)
-    if item.root is None:
-        return path
-    return {"kind": "shapenet", "path": path, "root": os.path.realpath(item.root), "version": item.version}
+    if item.given is None:
+        path = os.path.realpath(item.path)
+        if item.root is None:
+            return path
+        return {"kind": "shapenet", "path": path, "root": os.path.realpath(item.root), "version": item.version}
+    root, rel = item.given
+    if item.root is not None:
+        return {"kind": "shapenet", "root": root, "path": rel, "version": item.version}
+    record = {"kind": "meshes", "root": root, "path": rel}
+    if item.orientation is not None:
+        record.update(up=item.orientation[0], front=item.orientation[1])
+    return record
 
 
 def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,

@@ -12,8 +12,9 @@ from pathlib import Path
 
 import click
 
-from . import __version__, contract, options, splits
+from . import __version__, catalog, contract, options, splits
 from .options import ArgError
+from .settings import LIGHTING
 
 EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
@@ -30,7 +31,7 @@ def main() -> None:
     """Regenerate the ShapeNetCOCO / ShapeNetPlain datasets (NOCS and X-NOCS maps)."""
 
 
-@main.command()
+@main.command(short_help="Render a dataset into OUT (resumes an unfinished one).")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--shapenet", "shapenet_dir", multiple=True, metavar="[CATEGORIES=]DIR",
               help="ShapeNetCore v1 or v2 folder (layout detected per root). Repeatable: CATEGORIES=DIR "
@@ -38,25 +39,50 @@ def main() -> None:
                    "of --categories; e.g. --shapenet cars=/data/ShapeNetCore.v2 "
                    "--shapenet airplanes,chairs=/data/ShapeNetCore.v1.")
 @click.option("--meshes", "mesh_dir", type=click.Path(path_type=Path),
-              help="Any folder tree of OBJ/PLY/GLB/OFF/STL meshes, rendered as --category.")
+              help="Any folder tree of OBJ/PLY/GLB/OFF/STL meshes, rendered as --category; each file is "
+                   "taken as +Y up with its front facing -Z (ShapeNet v2's frame) unless --up/--front say "
+                   "otherwise.")
 @click.option("--category", help="Category of --meshes (name or synset).")
+@click.option("--up", type=click.Choice(options.UP_AXES), default=None,
+              help="--meshes: the files' up axis [default: y, ShapeNet's convention; z for Blender / CAD "
+                   "exports]. Each mesh is rotated into ShapeNet's frame (+Y up, front -Z) when prepared, so "
+                   "cameras and NOCS treat it like a ShapeNet model.")
+@click.option("--front", type=click.Choice(options.FRONT_AXES), default=None,
+              help="--meshes: the direction the objects' fronts face in the files [default: -z with --up y "
+                   "(ShapeNet v2: cars face -Z), -y with --up z (Blender's front view)]; must be perpendicular "
+                   "to --up.")
 @click.option("--categories", default="cars,chairs,airplanes", show_default=True,
               help="Comma-separated categories (names or synsets) for --shapenet and the embedded default.")
 @click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
-@click.option("--variant", default="coco", show_default=True, help="Preset: coco or plain.")
+@click.option("--variant", type=click.Choice(catalog.preset_names()), default="coco", show_default=True,
+              help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
 @click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
-@click.option("--width", type=int, help="Image width in pixels (intrinsics scale with it unless given).")
-@click.option("--height", type=int, help="Image height in pixels.")
+@click.option("--width", type=int, help="Image width in pixels, 8..16384 (the intrinsics scale with it unless "
+              "given; without --height the height keeps the preset's 4:3).")
+@click.option("--height", type=int, help="Image height in pixels, 8..16384 (without --width the width keeps "
+              "the preset's 4:3).")
 @click.option("--focal", type=float, help="Focal length in pixels (fx = fy).")
 @click.option("--cx", type=float, help="Principal point x in pixels (OpenCV, pixel centres at integers).")
 @click.option("--cy", type=float, help="Principal point y in pixels.")
 @click.option("--samples", type=int, help="Cycles samples of the RGB render.")
 @click.option("--denoise", type=click.Choice(["fast", "accurate", "none"]), help="OpenImageDenoise prefilter.")
-@click.option("--distance", help="Camera distance LO,HI in bounding-box diagonals.")
-@click.option("--elevation", help="Camera elevation LO,HI in degrees.")
-@click.option("--azimuth", help="Camera azimuth LO,HI in degrees.")
+@click.option("--distance", metavar="LO,HI|D",
+              help="Camera distance in bounding-box diagonals: LO,HI (uniform) or one value (fixed) "
+                   "[default: the preset's]. Below about 1.4 (computed from the intrinsics) the object may "
+                   "leave the frame: a warning names the limit.")
+@click.option("--elevation", metavar="LO,HI|A",
+              help="Camera elevation in degrees, within [-90, 90]: LO,HI (uniform) or one value "
+                   "[default: the preset's].")
+@click.option("--azimuth", metavar="LO,HI|A",
+              help="Camera azimuth in degrees, within [-360, 360]: LO,HI (uniform) or one value "
+                   "[default: the preset's, -180,180]; 0 looks at the object's front.")
 @click.option("--layers", type=int, help="Also write the first K depth-peeling layers (nocs_kK, depth_kK).")
-@click.option("--backgrounds", help="Photo folder (e.g. COCO train2017), or panoramas | skimage | white.")
+@click.option("--backgrounds", help="Photo folder (e.g. COCO train2017), or panoramas | skimage | white "
+              "[coco: panoramas; plain: white].")
+@click.option("--lighting", type=click.Choice(LIGHTING), default="auto", show_default=True,
+              help="auto: the panorama lights the object when backgrounds are panoramas, else the paper's "
+                   "camera-relative lights; camera: always the camera-relative lights; environment: the "
+                   "panorama (needs --backgrounds panoramas).")
 @click.option("--coco-annotations", type=click.Path(path_type=Path),
               help="COCO instances_*.json: skip photos showing the rendered category.")
 @click.option("--split", "split_text", default="0.8,0.1,0.1", show_default=True,
@@ -66,7 +92,8 @@ def main() -> None:
               help="Blender processes in parallel: N, or auto (one per core, or per --threads cores; at most "
                    "one per instance left and per 1.5 GB of free memory; one per GPU on GPU devices).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
-@click.option("--timeout", type=float, default=900.0, show_default=True, help="Seconds per instance.")
+@click.option("--timeout", type=float, default=900.0, show_default=True,
+              help="Seconds per instance's Blender phase (the worker is killed and restarted).")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
 @click.option("--memory-limit", type=int, help="Address-space cap per Blender worker, in MB (a mesh over it fails).")
 @click.option("--device", type=click.Choice(["cpu", "cuda", "optix", "auto"]), default="cpu", show_default=True,
@@ -82,8 +109,8 @@ def main() -> None:
 @click.option("--no-pin", is_flag=True,
               help="Do not pin each local worker to cores of its own (pinned when they fit the run's cores).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, views, width, height,
-             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds,
+def generate(out, shapenet_dir, mesh_dir, category, up, front, categories, limit, variant, views, width, height,
+             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds, lighting,
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
@@ -95,14 +122,15 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         workers = options.parse_workers(workers_text)
         options.check_out(out)
         settings = options.render_settings(variant, views, width, height, focal, cx, cy, samples, denoise,
-                                           distance, elevation, azimuth, layers, seed, half, engine)
+                                           distance, elevation, azimuth, layers, seed, half, engine, lighting)
+        background_kind = backgrounds if backgrounds is not None else settings.background["kind"]
+        options.check_lighting(lighting, background_kind)
         run = options.run_options(out, timeout, memory_limit, threads, no_pin, device, gpus, executor,
                                   ray_address, shard, progress=not no_progress)
         with warnings.catch_warnings(record=True) as caught:  # discovery's warnings: one line each
             warnings.simplefilter("always")
-            chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed,
-                            backgrounds if backgrounds is not None else settings.background["kind"],
-                            coco_annotations, split_text, split_file)
+            chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed, background_kind,
+                            coco_annotations, split_text, split_file, up, front)
         for caught_warning in caught:
             click.echo(f"warning: {caught_warning.message}", err=True)
         options.check_out_apart(out, input_roots(chosen.source, backgrounds))
@@ -113,8 +141,9 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         if run.shard is not None:
             index, count = run.shard
             items = [i for i in items if splits.shard_of(i.key, count) == index]
-        settings = settings.replace(source=chosen.source, background=describe_background(chosen.background),
-                                    split=chosen.split)
+        settings = settings.replace(source=chosen.source, split=chosen.split,  # paths as given, not this machine's
+                                    background=describe_background(chosen.background, background_kind,
+                                                                   coco_annotations))
         gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress,
                         synsets=tuple(c.synset for c in chosen.categories))
         done = gen.prepare_out()
@@ -122,6 +151,9 @@ def generate(out, shapenet_dir, mesh_dir, category, categories, limit, variant, 
         runner = make_executor(run, Path(out) / contract.LOGS_DIR)
     except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
         fail_usage("generate", exc)
+    too_near = options.distance_warning(settings, given=distance is not None)
+    if too_near:
+        click.echo(too_near, err=True)
     summary = gen.run(runner, run)
     click.echo(summary.line(), err=True)
     if summary.interrupted:
@@ -154,11 +186,12 @@ def input_roots(source: dict, backgrounds: str | None) -> list[tuple[str, Path]]
     return roots
 
 
-@main.command()
+@main.command(short_help="2-way Chamfer distance between two point sets.")
 @click.argument("a", type=click.Path(path_type=Path))
 @click.argument("b", type=click.Path(path_type=Path))
-@click.option("--max-points", type=int, default=None,
-              help="Prune each set to at most N random points first (the paper's evaluation: 8000).")
+@click.option("--max-points", type=int, default=None, metavar="N",
+              help="Prune each set to at most N seeded random points first [default: none, every point is "
+                   "used; the paper's evaluation used 8000].")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the pruning.")
 def chamfer(a, b, max_points, seed):
     """2-way Chamfer distance between point sets A and B (.ply, .npy, a view's Layers.exr or

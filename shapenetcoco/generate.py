@@ -267,6 +267,19 @@ class Generator:
         shutil.rmtree(partial, ignore_errors=True)
         built.timings["finalize"] = built.timings.get("finalize", 0.0) + time.perf_counter() - t0
 
+    def reset_failures(self) -> None:
+        """failures.jsonl lists the failures of this run only (those of a run before are retried): an
+        empty file, made atomically, that :meth:`fail` appends to, so it exists after every run,
+        empty when nothing failed. On a full disk it is truncated in place (no new block needed)."""
+        path = self.out / contract.FAILURES
+        try:
+            mf.write_atomic(path, "")
+        except OSError as exc:
+            if not disk_full(self.out, exc):
+                raise
+            with open(path, "w"):
+                pass
+
     def fail(self, item: MeshItem, exc: BaseException) -> None:
         shutil.rmtree(partial_dir(self.out, item.key), ignore_errors=True)
         if disk_full(self.out, exc):
@@ -295,9 +308,12 @@ class Generator:
     def spec(self, run: RunSettings) -> BuildSpec:
         """What every build of this run needs (picklable; the opened background travels along
         only within this process)."""
+        from .sources.select import describe_background
+
+        # the record names a photo folder as given; a build elsewhere reopens it by absolute path
         return BuildSpec(out=str(self.out), render=self.settings, split_of=dict(self.split_of),
                          device=run.device, timeout=run.timeout,
-                         background=None if self.background is None else self.settings.background,
+                         background=None if self.background is None else describe_background(self.background),
                          opened=self.background)
 
     def run(self, executor, run: RunSettings) -> Summary:
@@ -305,7 +321,7 @@ class Generator:
         ``RayExecutor``: ``run(spec, items, on_result, stop)``) and install the results as they come."""
         start, cpu0 = time.perf_counter(), os.times()
         done = self.done if self.done is not None else self.prepare_out()
-        (self.out / contract.FAILURES).unlink(missing_ok=True)  # failures of this run only; retried
+        self.reset_failures()
         todo = [i for i in self.items if i.key not in done]
         if len({i.key for i in todo}) != len(todo):
             raise ValueError("an instance is listed twice")
@@ -404,5 +420,7 @@ def write_index(out: Path, records: list[dict], dataset: dict) -> None:
               "per_category": {}}
     for r in records:
         counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
+    if not (out / contract.FAILURES).exists():  # a merge: its shards had no failures
+        mf.write_atomic(out / contract.FAILURES, "")
     mf.write_atomic(out / contract.DATASET_JSON, json.dumps(dict(dataset, counts=counts), indent=1,
                                                             sort_keys=True) + "\n")

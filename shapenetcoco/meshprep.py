@@ -3,7 +3,9 @@ canonical OBJ + MTL Blender imports, compute its NOCS transform; write procedura
 
 The NOCS transform (docs/design.md, "NOCS transform"): ``nocs = (p - centre) / diagonal + 0.5``
 with ``centre`` and ``diagonal`` of the tight axis-aligned bounding box of the
-vertices used by faces, in the file's own axes.
+vertices used by faces, in the file's own axes; a ``--meshes`` file with other axes
+(``--up``/``--front``) is first rotated into ShapeNet's frame (+Y up, front -Z), so that
+cameras, NOCS and everything downstream treat it as a ShapeNet model.
 
 Blender never reads a user's mesh, MTL or texture path: every non-procedural input (OBJ,
 PLY, GLB/GLTF, OFF, STL) is parsed here (``objcanon.py``, ``mtl.py``; trimesh for all but
@@ -49,6 +51,37 @@ def nocs_transform(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     used = vertices[np.unique(faces)] if len(faces) else vertices
     lo, hi = used.min(axis=0), used.max(axis=0)
     return (lo + hi) / 2.0, float(np.linalg.norm(hi - lo))
+
+
+SHAPENET_FRAME = ("y", "-z")  # ShapeNet v2: +Y up, the front faces -Z (cameras.spherical_eye's azimuth 0)
+
+
+def _axis(name: str) -> np.ndarray:
+    """The unit vector of an axis name: "x", "+y", "-z", ..."""
+    name = name.strip().lower()
+    sign = -1.0 if name.startswith("-") else 1.0
+    vector = np.zeros(3)
+    vector["xyz".index(name.lstrip("+-"))] = sign
+    return vector
+
+
+def frame_rotation(up: str, front: str) -> np.ndarray:
+    """(3, 3) rotation taking a file whose ``up`` axis is up and whose front faces ``front`` into
+    ShapeNet's frame (+Y up, front -Z): rows ``-(u x f)``, ``u``, ``-f``; a signed permutation with
+    determinant +1 (faces keep their winding). ValueError when the two are not perpendicular."""
+    u, f = _axis(up), _axis(front)
+    if abs(float(u @ f)) > 0.5:
+        raise ValueError(f"front {front} is not perpendicular to up {up}")
+    return np.stack([-np.cross(u, f), u, -f])
+
+
+def to_shapenet_frame(points: np.ndarray, up: str, front: str) -> np.ndarray:
+    """(n, 3) ``points`` (or normals) of a file with axes ``up``/``front`` in ShapeNet's frame;
+    exact (each coordinate is one input coordinate, maybe negated)."""
+    R = frame_rotation(up, front)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    axis, sign = np.abs(R).argmax(axis=1), R[np.arange(3), np.abs(R).argmax(axis=1)]
+    return points[:, axis] * sign
 
 
 def read_mesh_file(path: Path) -> bytes:
@@ -155,6 +188,10 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         shutil.rmtree(out)
     out.mkdir(parents=True)
     canon, warnings = canonical(path, Path(item.asset_root or path.parent), out)
+    if item.orientation is not None and tuple(item.orientation) != SHAPENET_FRAME:
+        canon.vertices = to_shapenet_frame(canon.vertices, *item.orientation)
+        if len(canon.normals):
+            canon.normals = to_shapenet_frame(canon.normals, *item.orientation)
     tri, centre, diagonal = check(canon, path)
     obj = objcanon.write(canon, out)
     return PreparedMesh(obj, centre, diagonal, len(tri), len(canon.vertices), tuple(warnings))

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from . import catalog, contract
-from .settings import RenderSettings, RunSettings
+from .settings import LIGHTING, RenderSettings, RunSettings
 
 
 class ArgError(Exception):
@@ -136,16 +136,102 @@ def check_out_apart(out: Path, roots: list[tuple[str, Path]]) -> None:
             raise ArgError("OUT", f"{out} contains the {option} folder {root}; put OUT elsewhere")
 
 
+SIZE_RANGE = (8, 16384)  # pixels, each side
+
+
+def image_size(preset: dict, width: int | None, height: int | None) -> tuple[int, int]:
+    """(width, height) of ``--width``/``--height``; a side not given follows the preset's aspect.
+
+    Every error names an option the user gave, with the value given: a given side out of
+    range names itself, and a derived side out of range names the side it came from.
+    """
+    lo, hi = SIZE_RANGE
+    base_w, base_h = preset["width"], preset["height"]
+    for arg, value in (("--width", width), ("--height", height)):
+        if value is not None and not lo <= value <= hi:
+            raise ArgError(arg, f"must be between {lo} and {hi} pixels, got {value}")
+    if width is not None and height is not None:
+        return width, height
+    if width is not None:
+        given, value, other, derived = "--width", width, "height", round(base_h * (width / base_w))
+    else:
+        given, value, other, derived = "--height", height, "width", round(base_w * (height / base_h))
+    if not lo <= derived <= hi:
+        raise ArgError(given, f"{value} gives a {other} of {derived} px at the preset's {base_w}x{base_h} aspect, "
+                       f"outside {lo}..{hi}; give --{other} too")
+    return (value, derived) if given == "--width" else (derived, value)
+
+
+def frame_limit(intr) -> float:
+    """The closest camera distance (bounding-box diagonals) at which the bounding sphere (radius
+    half a diagonal) fits the image around the optical axis: ``0.5 / sin(smallest half field of
+    view)`` (``cameras.sphere_fits``); 1.39 for the presets' 640x480, f = 617.1 px."""
+    return 0.5 / math.sin(min(intr.half_fov()))
+
+
+def distance_warning(settings: RenderSettings, given: bool) -> str | None:
+    """The one warning line for a distance range that starts below :func:`frame_limit`, or None."""
+    limit = frame_limit(settings.intrinsics)
+    lo = settings.distance[0]
+    if lo >= limit - 1e-9:
+        return None
+    named = "--distance" if given else f"--distance (preset {settings.variant})"
+    return (f"warning: {named}: {lo:g} diagonals is below {limit:.3g}, the closest distance at which the "
+            f"object's bounding sphere fits the {settings.width}x{settings.height} image (f = {settings.fx:g} px); "
+            "views nearer than that may cut the object off at the image border")
+
+
+def check_lighting(lighting: str, background: str) -> None:
+    """``--lighting environment`` needs the panorama backgrounds (their light is the environment)."""
+    if lighting not in LIGHTING:
+        raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
+    if lighting == "environment" and background != "panoramas":
+        raise ArgError("--lighting", f"environment lights the object with the panorama behind it, so it needs "
+                       f"--backgrounds panoramas (this run's backgrounds: {background}); use auto or camera")
+
+
+UP_AXES = ("y", "z")
+FRONT_AXES = ("-z", "+z", "-x", "+x", "-y", "+y")
+DEFAULT_FRONT = {"y": "-z", "z": "-y"}  # ShapeNet v2's frame; Blender's (front view looks along +Y)
+
+
+def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, str] | None:
+    """(up, front) of ``--up``/``--front`` for a ``--meshes`` source (defaults: y and ShapeNet
+    v2's -z; with ``--up z``: -y); None for the other sources, which are in ShapeNet's frame."""
+    if not meshes:
+        for arg, value in (("--up", up), ("--front", front)):
+            if value is not None:
+                raise ArgError(arg, "only for --meshes (ShapeNet and the embedded default are in ShapeNet's "
+                               "frame already)")
+        return None
+    up = "y" if up is None else str(up).lower().lstrip("+")
+    if up not in UP_AXES:
+        raise ArgError("--up", f"expected {' or '.join(UP_AXES)}, got {up!r}")
+    front = DEFAULT_FRONT[up] if front is None else str(front).lower()
+    if front in ("x", "y", "z"):
+        front = "+" + front
+    if front not in FRONT_AXES:
+        raise ArgError("--front", f"expected one of {', '.join(FRONT_AXES)}, got {front!r}")
+    if front[1] == up:
+        raise ArgError("--front", f"{front} is along --up {up}; the front must be perpendicular to up "
+                       f"(e.g. {DEFAULT_FRONT[up]})")
+    return up, front
+
+
 def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,
                     samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
-                    seed: int = 0, half: bool = False, engine: str = "cycles") -> RenderSettings:
+                    seed: int = 0, half: bool = False, engine: str = "cycles",
+                    lighting: str = "auto") -> RenderSettings:
     """The variant's preset with every option given on the command line applied and checked.
 
     A new image size scales the preset's intrinsics unless ``focal``/``cx``/``cy`` are given.
-    Source, background and split are filled in later (``sources/select.py``).
+    Source, background and split are filled in later (``sources/select.py``); whether
+    ``lighting`` suits the background is :func:`check_lighting`'s.
     """
     if variant not in catalog.preset_names():
         raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
+    if lighting not in LIGHTING:
+        raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
     try:
         preset = catalog.load_preset(variant)
     except ValueError as exc:
@@ -153,12 +239,7 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
     config = dict(preset)
     base_w, base_h = preset["width"], preset["height"]
     if width is not None or height is not None:
-        width = width if width is not None else round(base_w * (height / base_h))
-        height = height if height is not None else round(base_h * (width / base_w))
-        if not (8 <= width <= 16384):
-            raise ArgError("--width", f"must be between 8 and 16384 pixels, got {width}")
-        if not (8 <= height <= 16384):
-            raise ArgError("--height", f"must be between 8 and 16384 pixels, got {height}")
+        width, height = image_size(preset, width, height)
         scale = width / base_w
         config.update(width=width, height=height, fx=preset["fx"] * scale, fy=preset["fy"] * scale,
                       cx=(preset["cx"] + 0.5) * scale - 0.5, cy=(preset["cy"] + 0.5) * (height / base_h) - 0.5)
@@ -190,14 +271,18 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
         value = parse_range(arg, text)
         if value is not None:
             config[key] = value
+    shown = {"distance": distance, "elevation": elevation, "azimuth": azimuth}
+    shown = {k: repr(v) if v is not None else f"the preset's {config[k][0]:g},{config[k][1]:g}"
+             for k, v in shown.items()}
     if config["distance"][0] <= 0.5:
-        raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object)")
+        raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object), "
+                       f"got {shown['distance']}")
     if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
-        raise ArgError("--elevation", "must lie within [-90, 90] degrees")
+        raise ArgError("--elevation", f"must lie within [-90, 90] degrees, got {shown['elevation']}")
     if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
-        raise ArgError("--azimuth", "must lie within [-360, 360] degrees")
+        raise ArgError("--azimuth", f"must lie within [-360, 360] degrees, got {shown['azimuth']}")
     try:
-        return RenderSettings.from_preset(config, seed=seed, half=bool(half), engine=engine)
+        return RenderSettings.from_preset(config, seed=seed, half=bool(half), engine=engine, lighting=lighting)
     except (TypeError, ValueError) as exc:
         raise ArgError("--variant", f"preset {variant!r} is malformed ({exc})") from None
 

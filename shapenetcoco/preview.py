@@ -71,10 +71,11 @@ def _save_image(image, path: Path) -> None:
     image.save(path, format=IMAGE_SUFFIXES[path.suffix.lower()])
 
 
-@click.command("preview")
+@click.command("preview", short_help="Contact sheet of an instance, or a grid of a dataset.")
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("-o", "--output", type=click.Path(path_type=Path),
-              help="Image to write (.png, .jpg, .webp): a contact sheet for an instance, a grid for a dataset.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), metavar="FILE.png",
+              help="Image to write (.png, .jpg, .webp): a contact sheet for an instance, a grid for a dataset. "
+                   "Required, unless --ply or --html is given for an instance folder.")
 @click.option("--views", "views_text", help="Instance: the views shown as rows, e.g. 0,3,7 or 0-4 (default all).")
 @click.option("--n", "n_instances", type=int, default=16, show_default=True,
               help="Dataset: random instances in the grid.")
@@ -102,8 +103,9 @@ def command(path, output, views_text, n_instances, seed, tile_width, ply, html, 
     try:
         kind = data.kind_of(path)
         if output is None and ply is None and html is None:
-            raise usage("nothing to write: give -o FILE.png" + (", --ply FILE.ply or --html FILE.html"
-                                                                 if kind == "instance" else ""))
+            raise usage("-o: required: nothing to write; give -o FILE.png" +
+                        (" (or --ply FILE.ply / --html FILE.html for the point cloud)" if kind == "instance"
+                         else " (a dataset folder gives a grid image only)"))
         _check_output("-o", output, IMAGE_SUFFIXES)
         _check_output("--ply", ply, {".ply"})
         _check_output("--html", html, {".html", ".htm"})

@@ -20,6 +20,7 @@ from typing import Any
 from .cameras import Intrinsics
 
 Range = tuple[float, float]
+LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs panorama backgrounds
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,7 @@ class RenderSettings:
     seed: int = 0                # seed of every random choice
     half: bool = False           # half floats in Layers.exr
     engine: str = "cycles"       # renderer of the RGB images: cycles | eevee
+    lighting: str = "auto"       # auto | camera (the camera-relative lights) | environment (the panorama)
     source: dict = field(default_factory=lambda: {"kind": "procedural"})  # where the meshes come from
     split: dict = field(default_factory=dict)   # how instances were assigned to splits
 

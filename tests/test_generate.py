@@ -213,12 +213,13 @@ def test_shapenet_roots_per_category(tmp_path, real_meshes):
     run_cli("generate", out, "--shapenet", f"cars={v2}", "--shapenet", f"chair={v1}", "--categories", "chairs,cars",
             "--views", "1", *SMALL, check=0)
     sources = {r["model_id"]: r["source"] for r in instances(out)}
-    assert sources == {
-        "chair111": {"kind": "shapenet", "path": str(chair.resolve()), "root": str(v1.resolve()), "version": "v1"},
-        "car222": {"kind": "shapenet", "path": str(car.resolve()), "root": str(v2.resolve()), "version": "v2"}}
+    assert sources == {  # each root as given, the mesh path below it
+        "chair111": {"kind": "shapenet", "path": "03001627/chair111/model.obj", "root": str(v1), "version": "v1"},
+        "car222": {"kind": "shapenet", "path": "02958343/car222/models/model_normalized.obj", "root": str(v2),
+                   "version": "v2"}}
     assert json.loads((out / "dataset.json").read_text())["config"]["source"] == {"kind": "shapenet", "roots": [
-        {"categories": ["chairs"], "root": str(v1.resolve()), "version": "v1"},
-        {"categories": ["cars"], "root": str(v2.resolve()), "version": "v2"}]}
+        {"categories": ["chairs"], "root": str(v1), "version": "v1"},
+        {"categories": ["cars"], "root": str(v2), "version": "v2"}]}
     run_cli("verify", out, "--json", tmp_path / "report.json", check=0)  # verify reads the mesh from "path"
     report = json.loads((tmp_path / "report.json").read_text())["instances"]
     assert all(report[key]["chamfer_x100"] is not None for key in ("03001627/chair111", "02958343/car222"))
@@ -263,7 +264,7 @@ def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
     (root / "02958343" / "k1" / "models" / "model_normalized.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     items, _, source = find_items((str(root),), None, None, "cars", None, 0)
     assert [(i.key, i.root, i.version) for i in items] == [("02958343/k1", root.resolve(), "v2")]
-    assert source == {"kind": "shapenet", "root": str(root.resolve()), "version": "v2"}
+    assert source == {"kind": "shapenet", "root": str(root), "version": "v2"}  # as given
     result = run_cli("generate", tmp_path / "out", "--shapenet", f"cars={root}", "--shapenet", f"car={root}",
                      "--categories", "cars", "--no-progress")
     assert result.returncode == 2 and result.stderr.strip().splitlines() == [
@@ -329,8 +330,11 @@ def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     poses = [json.loads(p.read_text()) for p in out.rglob("*_Camera.json")]
     assert all(p["background"]["path"] == "ok.png" for p in poses)
     warned = [w for p in poses for w in p["warnings"]]
+    skipped = [w for w in warned if w.startswith("skipped background")]
     # 12 draws from two photos: the broken one is drawn (and skipped) with certainty for this seed
-    assert warned and "broken.jpg" in warned[0] and "broken.jpg" in result.stderr
+    assert skipped and all("broken.jpg" in w for w in skipped) and "broken.jpg" in result.stderr
+    # ok.png (100x80) is smaller than most crops' output: upscaling is recorded too
+    assert any("ok.png" in w and "upscaled by" in w for w in warned)
 
 
 def test_large_units_and_second_run_refused(tmp_path):

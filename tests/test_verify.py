@@ -301,10 +301,10 @@ def moved_meshes(real_dataset, tmp_path) -> tuple[Path, Path]:
     shutil.copytree(real_dataset, out)
     lines = []
     for r in records(out):
-        source = Path(r["source"])
+        source = Path(r["source"]["root"]) / r["source"]["path"]  # the root as given, the path below it
         (new / r["model_id"]).mkdir(parents=True)
         shutil.copy(source, new / r["model_id"] / "model.obj")
-        r["source"] = str(tmp_path / "moved_away" / source.parent.name / source.name)  # no longer there
+        r["source"] = dict(r["source"], root=str(tmp_path / "moved_away"))  # no longer there
         lines.append(json.dumps(r, sort_keys=True))
     (out / "manifest.jsonl").write_text("\n".join(lines) + "\n")
     return out, new

@@ -47,12 +47,12 @@ def _counts(command: str, text: str) -> list[int]:
     return counts
 
 
-@click.group("model")
+@click.group("model", short_help="Train, evaluate and run the paper's reference network.")
 def command() -> None:
     """PyTorch reference model of the paper (SegNet, permutation-equivariant multi-view)."""
 
 
-@command.command()
+@command.command(short_help="Train on DATA's train split (resumable).")
 @click.argument("data", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Run folder: last.pt (checkpoint, resumed by the same command) and log.jsonl.")
@@ -63,11 +63,12 @@ def command() -> None:
               help="multi: views per set (with --variable: the most, 1..N at random per batch).")
 @click.option("--variable", is_flag=True, help="multi: a random number of views from 1 to --views.")
 @click.option("--size", help="Network image size WxH (nearest-neighbour resize; default: the data's).")
-@click.option("--epochs", type=int, default=10, show_default=True)
+@click.option("--epochs", type=int, default=10, show_default=True, help="Passes over the training split.")
 @click.option("--batch-size", type=int, default=None,
               help="Views (single) or view sets (multi) per batch [paper: 2 single, 1 multi].")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the weights, the batch order and the view sets.")
 @click.option("--width-mult", type=float, default=1.0, show_default=True,
               help="Channel multiplier of SegNet (1: 64-128-256-512-512; 0.25 for a CPU model).")
 @click.option("--loss", type=click.Choice(["mask-l2", "l2"]), default="mask-l2", show_default=True,
@@ -113,19 +114,21 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
     click.echo(f"checkpoint: {Path(out) / 'last.pt'} (epoch {ckpt['epoch']})")
 
 
-@command.command("eval")
+@command.command("eval", short_help="Chamfer x100 per view count (Table 2) and DLT cameras.")
 @click.argument("data", type=click.Path(path_type=Path))
 @click.argument("checkpoints", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--views", "counts", default="1,2,3,5", show_default=True, help="View counts (columns).")
-@click.option("--split", default="test", show_default=True)
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="test", show_default=True,
+              help="Split of DATA to evaluate.")
 @click.option("--threshold", type=float, default=0.7, show_default=True, help="Mask probability threshold.")
 @click.option("--max-points", type=int, default=8000, show_default=True, help="Prune each cloud (seeded).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the point pruning and the robust DLT fits.")
 @click.option("--limit", type=int, help="At most N instances.")
 @click.option("--json", "json_out", type=click.Path(path_type=Path),
               help="Results file [default: eval_<split>.json beside the first checkpoint].")
-@click.option("--device", default="auto", show_default=True)
-@click.option("--no-progress", is_flag=True)
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
 def evaluate(data, checkpoints, counts, split, threshold, max_points, seed, limit, json_out, device, no_progress):
     """Chamfer x100 of view unions (Table 2) and DLT cameras for CHECKPOINTS (run folders or .pt)."""
     _need_torch("eval")
@@ -149,12 +152,12 @@ def evaluate(data, checkpoints, counts, split, threshold, max_points, seed, limi
     click.echo(f"results: {path}")
 
 
-@command.command()
+@command.command(short_help="Predict the maps and union.ply of one object's photos.")
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.argument("images", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--threshold", type=float, default=0.7, show_default=True, help="Mask probability threshold.")
-@click.option("--device", default="auto", show_default=True)
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 def predict(checkpoint, images, out, threshold, device):
     """Predict the maps of the RGB images in IMAGES (one object) into OUT, with union.ply."""
     _need_torch("predict")

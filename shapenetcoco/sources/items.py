@@ -37,7 +37,8 @@ class MeshItem:
     ``path`` is the mesh file for ShapeNet and mesh folders; for the procedural
     source it is None and ``procedural`` holds (category, index, seed). ShapeNet items
     also carry the ``--shapenet`` root they come from and the layout of their model
-    folder (``version``: "v1" or "v2"); both are None for other sources.
+    folder (``version``: "v1" or "v2"); both are None for other sources. ``path`` and
+    ``asset_root`` are absolute (read wherever the build runs); ``given`` is what is recorded.
     """
 
     category: str
@@ -48,6 +49,12 @@ class MeshItem:
     asset_root: Path | None = None  # textures must lie inside this folder (None: the mesh's folder)
     root: Path | None = None  # ShapeNet: the --shapenet root of the model
     version: str | None = None  # ShapeNet: "v1" or "v2", the layout of the model's folder
+    # (the source root as given on the command line, the mesh path below it, POSIX): what the
+    # manifest records instead of this machine's absolute paths; None: the absolute path
+    given: tuple[str, str] | None = None
+    # --meshes: (up, front) axes of the file ("y"/"z", "-z"/"+x"/...), rotated into ShapeNet's
+    # frame when the mesh is prepared (meshprep.to_shapenet_frame); None: used as it is
+    orientation: tuple[str, str] | None = None
 
     @property
     def key(self) -> str:

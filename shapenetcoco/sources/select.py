@@ -6,12 +6,13 @@ every error is an ``options.ArgError`` naming the option.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 from .. import catalog, splits
-from ..options import ArgError
+from ..options import ArgError, orientation
 from . import meshfolder, shapenet
 from .items import MeshItem
 
@@ -109,18 +110,32 @@ def shapenet_source(roots: list[tuple[list[catalog.Category], Path]], cats: list
         except ValueError as exc:
             looked = ", ".join(f"{c.name} ({c.synset})" for c in group)
             raise ArgError("--shapenet", f"{exc}; looked for {looked}") from None
-        described.append({"categories": [c.name for c in group], "root": str(root.resolve()), "version": version})
+        described.append({"categories": [c.name for c in group], "root": str(root), "version": version})
         root_of.update({c.synset: root for c in group})
-    items = [item for cat in cats for item in shapenet.list_models(root_of[cat.synset], cat, limit)]
+    items = [portable(item, root_of[cat.synset])
+             for cat in cats for item in shapenet.list_models(root_of[cat.synset], cat, limit)]
     if len(described) == 1:  # one root: the form datasets made before several roots resume with
         return items, {"kind": "shapenet", "root": described[0]["root"], "version": described[0]["version"]}
     return items, {"kind": "shapenet", "roots": described}
 
 
-def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tuple[list, list, dict]:
+def portable(item: MeshItem, root: Path, orient: tuple[str, str] | None = None) -> MeshItem:
+    """``item`` of the source root ``root`` as given on the command line: read through absolute
+    paths (a Ray actor or a worker may run in another folder), recorded as ``root`` as given and
+    the path below it (``MeshItem.given``), so that no record names this machine's folders."""
+    base = Path(root).absolute()
+    rel = Path(item.path).relative_to(root)  # the item's path is root / rel, as listed
+    asset = None if item.asset_root is None else base / Path(item.asset_root).relative_to(root)
+    return dataclasses.replace(item, path=base / rel, asset_root=asset, given=(str(root), rel.as_posix()),
+                               orientation=orient)
+
+
+def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=None,
+               front=None) -> tuple[list, list, dict]:
     """(items, categories, source description) of ``--shapenet``, ``--meshes`` or the embedded default.
 
-    ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`).
+    ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`);
+    ``up``/``front``: the ``--meshes`` axes (``options.orientation``). Roots are recorded as given.
     """
     if limit is not None and limit < 1:
         raise ArgError("--limit", f"must be >= 1, got {limit}")
@@ -129,6 +144,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tup
     shapenet_dir = list(shapenet_dir) if shapenet_dir else None
     if shapenet_dir is not None and mesh_dir is not None:
         raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
+    orient = orientation(up, front, mesh_dir is not None)
     items: list[MeshItem] = []
     if mesh_dir is not None:
         try:
@@ -145,13 +161,16 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed) -> tup
             cat = catalog.resolve_category(category)
         except ValueError as exc:
             raise ArgError("--category", str(exc)) from None
+        root = Path(mesh_dir)
         try:
-            items = meshfolder.list_models(Path(mesh_dir), cat, limit)
+            items = meshfolder.list_models(root, cat, limit)
         except meshfolder.MeshFolderError as exc:
             raise ArgError("--meshes", str(exc)) from None
         if not items:
             raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
-        return items, [cat], {"kind": "meshes", "root": str(Path(mesh_dir).resolve()), "category": cat.name}
+        items = [portable(item, root, orient) for item in items]
+        return items, [cat], {"kind": "meshes", "root": str(root), "category": cat.name,
+                              "up": orient[0], "front": orient[1]}
     try:
         cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
     except ValueError as exc:
@@ -204,13 +223,26 @@ def parse_fractions(split_text: str) -> tuple[float, float, float]:
         raise ArgError("--split", str(exc).split(": ", 1)[-1]) from None
 
 
-def describe_background(background) -> dict:
-    """How an opened background (None, a source, or one source per category) is recorded."""
+def describe_background(background, given: str | None = None, coco_annotations=None) -> dict:
+    """How an opened background (None, a source, or one source per category) is recorded.
+
+    With ``given`` (``--backgrounds`` as given) a photo folder is recorded as given, not as this
+    machine's absolute path, and so is ``coco_annotations``; without, as the source describes
+    itself (what a build in another process reopens)."""
     if background is None:
         return {"kind": "white"}
+
+    def one(source) -> dict:
+        d = source.describe()
+        if given is not None and d.get("kind") == "photos" and given not in BUILTIN_BACKGROUNDS:
+            d["root"] = str(Path(given))
+            if coco_annotations is not None and "coco_annotations" in d:
+                d["coco_annotations"] = str(Path(coco_annotations))
+        return d
+
     if isinstance(background, dict):
-        return {"per_category": {name: b.describe() for name, b in sorted(background.items())}}
-    return background.describe()
+        return {"per_category": {name: one(b) for name, b in sorted(background.items())}}
+    return one(background)
 
 
 def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[list, dict, dict, list[str]]:
@@ -234,16 +266,16 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
     unknown = sorted(k for k in mapping if k not in known)
     warnings = [f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
                 f"(first: {unknown[0]}); they are ignored"] if unknown else []
-    desc = {"file": str(Path(split_file).resolve()),
+    desc = {"file": str(Path(split_file)),  # as given: no path of this machine
             "sha256": hashlib.sha256(Path(split_file).read_bytes()).hexdigest()}
     return items, split_of, desc, warnings
 
 
 def select(shapenet_dir, mesh_dir, category, categories, limit, seed, backgrounds, coco_annotations,
-           split_text, split_file) -> Selection:
+           split_text, split_file, up=None, front=None) -> Selection:
     """Everything ``generate`` renders, checked, in the order of the options' errors."""
     parse_fractions(split_text)  # before scanning a large source tree
-    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed)
+    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up, front)
     background = open_backgrounds(backgrounds, coco_annotations, cats)
     items, split_of, split, warnings = assign_splits(items, split_text, split_file)
     return Selection(items, cats, split_of, background, source, split, warnings)

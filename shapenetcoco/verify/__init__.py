@@ -43,6 +43,7 @@ import click
 import numpy as np
 
 from .. import contract
+from ..meshprep import SHAPENET_FRAME, to_shapenet_frame
 from .instance import check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
 from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset
@@ -50,8 +51,46 @@ from .structure import UNSAFE, check_structure, generation_in_progress, read_dat
 __all__ = ["verify", "command", "Report", "Problem", "Note", "Skip", "InstanceResult", "Tolerances"]
 
 
+def reading_record(record: dict) -> dict:
+    """The record as the checks read it: a source recorded as a root (as given to generate) and a
+    path below it names the joined path, found from where verify runs (or below ``--meshes``)."""
+    source = record.get("source")
+    if not (isinstance(source, dict) and isinstance(source.get("root"), str)
+            and isinstance(source.get("path"), str)) or Path(source["path"]).is_absolute():
+        return record
+    return dict(record, source=dict(source, path=str(Path(source["root"]) / source["path"])))
+
+
 def _check_one(args):
-    return check_instance(*args)
+    """One instance's checks. A ``--meshes`` source with other axes (``--up``/``--front``) was
+    rendered rotated into ShapeNet's frame: the checks against the mesh get the mesh rotated
+    the same way (a copy in a temporary folder)."""
+    out, record, meta, quick, tol, mesh_root = args
+    record = reading_record(record)
+    source = record.get("source")
+    axes = (source.get("up", "y"), source.get("front", "-z")) if isinstance(source, dict) else None
+    if quick or axes is None or tuple(axes) == SHAPENET_FRAME:
+        return check_instance(out, record, meta, quick, tol, mesh_root)
+    import tempfile
+
+    import trimesh
+
+    from .mesh import find_mesh
+
+    path, _ = find_mesh(out, record, mesh_root)
+    if path is None:
+        return check_instance(out, record, meta, quick, tol, mesh_root)
+    with tempfile.TemporaryDirectory(prefix="shapenetcoco-verify-") as tmp:
+        try:
+            mesh = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
+            rotated = trimesh.Trimesh(to_shapenet_frame(mesh.vertices, *axes), mesh.faces, process=False)
+            copy = Path(tmp) / f"{record.get('model_id', 'model')}.ply"
+            rotated.export(str(copy))
+            record = dict(record, source=str(copy))
+            mesh_root = None
+        except Exception:  # a mesh that does not load: the checks name it as they load it
+            pass
+        return check_instance(out, record, meta, quick, tol, mesh_root)
 
 
 def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = True,
@@ -85,7 +124,7 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
     return report
 
 
-@click.command("verify")
+@click.command("verify", short_help="Check that a dataset is intact and geometrically right.")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--quick", is_flag=True, help="Structure and content only (no geometry).")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write a machine-readable report.")
@@ -97,12 +136,16 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
               help="Largest one-way Chamfer x100 from the views' union to the mesh surface "
                    "(docs/accuracy.md, \"Verify tolerances\").")
 @click.option("--strict", is_flag=True, help="Notes and checks that could not run fail too.")
-@click.option("--no-progress", is_flag=True)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
 def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_progress):
     """Check that dataset OUT is intact and geometrically right (exit 0 ok, 1 failed, 2 usage)."""
-    if not out.exists():
+    if not out.exists() and not out.is_symlink():
         usage_error(f"OUT: {out} does not exist")
-    if not out.is_dir() or (not (out / contract.DATASET_JSON).exists()
+    if not out.exists():
+        usage_error(f"OUT: {out} does not exist (a broken link)")
+    if not out.is_dir():
+        usage_error(f"OUT: {out} is a file, not a dataset folder")
+    if (not (out / contract.DATASET_JSON).exists()
                             and not (out / contract.MANIFEST).exists()):
         usage_error(f"OUT: {out} is not a dataset (no dataset.json or manifest.jsonl)")
     if workers < 1:

@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from conftest import SMALL, instances, run_cli
+from shapenetcoco.colour import linear_to_srgb, srgb_to_linear
 
 CUBE = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
 IMAGE_EXT = r"(png|jpg|tga|bmp|tif|webp|exr|hdr)"
@@ -395,10 +396,15 @@ def test_glb_textures_are_checked(tmp_path):
         staged = list((tmp_path / name[:-4] / "mesh").glob("tex_*"))
         warnings = " | ".join(result.warnings)
         if name == "small.glb":
-            assert [p.read_bytes() for p in staged] == [small] and not warnings
-            assert "map_Kd tex_000.png" in (tmp_path / "small" / "mesh" / "model.mtl").read_text()
+            # the checked copy, byte for byte, and the PNG Blender reads: texture x base colour factor
+            assert sorted(p.name for p in staged) == ["tex_000.png", "tex_001.png"] and not warnings
+            assert (tmp_path / "small" / "mesh" / "tex_000.png").read_bytes() == small
+            assert "map_Kd tex_001.png" in (tmp_path / "small" / "mesh" / "model.mtl").read_text()
+            tinted = np.asarray(Image.open(tmp_path / "small" / "mesh" / "tex_001.png"))[0, 0, :3]
+            expected = linear_to_srgb(srgb_to_linear(np.array([250, 10, 10]) / 255) * [0.2, 0.4, 0.9]) * 255
+            assert np.abs(tinted - expected).max() <= 0.51
         elif name == "gif.glb":
-            assert [p.suffix for p in staged] == [".png"] and not warnings
+            assert [p.suffix for p in staged] == [".png", ".png"] and not warnings  # converted, then tinted
         else:
             assert not staged and "dropped, the material keeps its plain colour" in warnings, name
     assert "is 10000x10000 (100 MP), over the 64 MP budget" in " ".join(prepare(
@@ -424,7 +430,8 @@ def test_gltf_references_outside_are_refused(tmp_path):
     header["images"] = [{"uri": "data:image/png;base64," + base64.b64encode(png_bytes(Image.new("RGB", (2, 2))))
                          .decode()}]
     (model / "d.gltf").write_text(json.dumps(header))
-    assert len(list(Path(prepare(model / "d.gltf", tmp_path / "w2").obj_path).parent.glob("tex_*"))) == 1
+    # the checked copy and its product with the base colour factor
+    assert len(list(Path(prepare(model / "d.gltf", tmp_path / "w2").obj_path).parent.glob("tex_*"))) == 2
     (tmp_path / "out.bin").write_bytes(blob)
     header["buffers"] = [{"byteLength": len(blob), "uri": "../out.bin"}]
     (model / "b.gltf").write_text(json.dumps(header))
