@@ -209,6 +209,23 @@ def chamfer(a, b, max_points, seed):
     click.echo(f"chamfer {d:.8g}  x100 {100 * d:.6g}  ({len(pa)} vs {len(pb)} points)")
 
 
+@main.command("fetch-photos", short_help="Fetch 12 sharp licensed photographs for --backgrounds.")
+@click.argument("dest", type=click.Path(path_type=Path))
+@click.option("--deb", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+              help="An already downloaded mate-backgrounds_*.deb [default: apt-get download it].")
+def fetch_photos(dest, deb):
+    """Fetch the nature photographs of Debian's mate-backgrounds (GPL-2+) into DEST with their
+    licences (LICENSES.json, copyright); then use them with --backgrounds DEST."""
+    from .sources.backgrounds import BackgroundError, fetch_wallpapers
+
+    try:
+        folder = fetch_wallpapers(dest, deb=deb)
+    except BackgroundError as exc:
+        click.echo(f"shapenetcoco fetch-photos: error: {exc}", err=True)
+        sys.exit(1)
+    click.echo(f"photos: {folder} (use: shapenetcoco generate OUT --backgrounds {dest})")
+
+
 def check_device(device: str) -> int:
     """Ask Cycles (in a short Blender process) which GPU kinds it finds; ArgError if the one asked
     for is absent. Returns how many GPUs ``device`` will render on (0: auto falls back to the CPU)."""

@@ -98,7 +98,7 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
     return len(ordered)
 
 
-@click.command("merge")
+@click.command("merge", short_help="Merge finished shard datasets into one.")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.argument("shards", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--move", is_flag=True, help="Move the files instead of copying them (same filesystem).")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -220,7 +221,7 @@ def test_help_lines_are_whole_in_the_real_help():
     result = subprocess.run([sys.executable, "-m", "shapenetcoco.cli", "--help"], cwd=ROOT, capture_output=True,
                             text=True, env=dict(os.environ, COLUMNS="80"))
     commands = result.stdout.split("Commands:")[1]
-    assert "..." not in commands and "chamfer   2-way Chamfer distance between two point sets." in commands
+    assert "..." not in commands and re.search(r"chamfer +2-way Chamfer distance between two point sets\.\n", commands)
 
 
 def test_defaults_are_shown():

@@ -146,3 +146,22 @@ def test_fetch_the_real_package(tmp_path):
     # a second call finds the complete copy and downloads nothing
     mtime = os.path.getmtime(dest / "LICENSES.json")
     assert fetch_wallpapers(dest) == dest and os.path.getmtime(dest / "LICENSES.json") == mtime
+
+
+def test_fetch_photos_command(tmp_path):
+    """The CLI command fetches into DEST from a given .deb and answers errors in one line."""
+    import subprocess
+    import sys
+
+    deb = make_deb(tmp_path / "mate-backgrounds_1.0_all.deb", {
+        "./usr/share/backgrounds/mate/nature/red.png": png_bytes((255, 0, 0)),
+        "./usr/share/doc/mate-backgrounds/copyright": COPYRIGHT.encode()})
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-m", "shapenetcoco.cli", "fetch-photos", str(tmp_path / "p"), "--deb",
+                           str(deb)], cwd=root, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "p" / "red.png").is_file() and (tmp_path / "p" / "LICENSES.json").is_file()
+    (tmp_path / "junk.deb").write_bytes(b"junk")
+    done = subprocess.run([sys.executable, "-m", "shapenetcoco.cli", "fetch-photos", str(tmp_path / "q"), "--deb",
+                           str(tmp_path / "junk.deb")], cwd=root, capture_output=True, text=True)
+    assert done.returncode == 1 and done.stderr.count("\n") == 1 and "not a Debian package" in done.stderr
