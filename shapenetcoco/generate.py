@@ -77,6 +77,7 @@ class Summary:
     failed: int = 0
     views: int = 0
     seconds: float = 0.0
+    warnings: int = 0           # warning lines printed (dropped textures, skipped or upscaled photos, ...)
     failures: list = field(default_factory=list)
     phases: dict = field(default_factory=dict)
     stopped: str | None = None  # why the run stopped before the end (disk full)
@@ -84,7 +85,8 @@ class Summary:
 
     def line(self) -> str:
         rate = self.views / self.seconds if self.seconds > 0 else 0.0
-        return (f"made {self.made}, skipped {self.skipped} (already done), failed {self.failed}; "
+        warned = f", {self.warnings} warning(s) above" if self.warnings else ""
+        return (f"made {self.made}, skipped {self.skipped} (already done), failed {self.failed}{warned}; "
                 f"{self.views} views in {self.seconds:.1f} s ({rate:.2f} views/s)")
 
 
@@ -234,6 +236,7 @@ class Generator:
 
     def warn(self, message: str) -> None:
         with self.lock:
+            self.summary.warnings += 1
             tqdm.write(message, file=sys.stderr)
 
     def install(self, built: Built) -> None:

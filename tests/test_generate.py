@@ -335,6 +335,9 @@ def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     assert skipped and all("broken.jpg" in w for w in skipped) and "broken.jpg" in result.stderr
     # ok.png (100x80) is smaller than most crops' output: upscaling is recorded too
     assert any("ok.png" in w and "upscaled by" in w for w in warned)
+    # and the summary counts every warning it printed
+    printed = [line for line in result.stderr.splitlines() if line.startswith("warning: ")]
+    assert printed and f"{len(printed)} warning(s) above" in result.stderr
 
 
 def test_large_units_and_second_run_refused(tmp_path):
