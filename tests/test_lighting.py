@@ -104,3 +104,48 @@ def test_environment_is_checked(tmp_path):
     bad["views"][0]["environment"]["path"] = str(tmp_path / "missing.exr")
     with pytest.raises(JobError, match="environment.path"):
         check_job(bad)
+
+
+def test_planned_lighting_agrees_with_the_background(tmp_path):
+    """Through plan.build_job: the side of the sphere that is lit faces the panorama's bright disc
+    as the view's own background projection places it (camera direction C^T e_x)."""
+    from shapenetcoco import catalog, meshprep, plan
+    from shapenetcoco.sources.backgrounds import BundledPanoramas
+    from shapenetcoco.sources.backgrounds.projection import camera_to_panorama
+    from shapenetcoco.settings import RenderSettings
+    from shapenetcoco.sources.items import MeshItem
+
+    panos = tmp_path / "panos"
+    panos.mkdir()
+    bright_disc_panorama(panos / "disc.exr")
+    mesh_file = tmp_path / "sphere.obj"
+    trimesh.creation.icosphere(subdivisions=3, radius=0.5).export(str(mesh_file))
+    config = RenderSettings.from_preset(catalog.load_preset("coco"), width=W, height=H, fx=F, fy=F,
+                                        cx=(W - 1) / 2, cy=(H - 1) / 2, views=6, samples=16, seed=5,
+                                        lighting="environment", background={"kind": "panoramas"})
+    item = MeshItem("balls", "n0000000", "sphere", path=mesh_file)
+    mesh = meshprep.prepare(item, tmp_path, None)
+    job, meta, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"), BundledPanoramas(panos))
+    (tmp_path / "job.json").write_text(json.dumps(job))
+    worker = WorkerProcess(tmp_path / "worker.log")
+    try:
+        worker.run(tmp_path / "job.json", 300)
+    finally:
+        worker.close()
+    checked = 0
+    for view, view_meta in zip(job["views"], meta):
+        spec = view_meta["background"]
+        light = camera_to_panorama(spec["yaw_deg"], spec["pitch_deg"], spec["roll_deg"]).T @ [1.0, 0.0, 0.0]
+        assert view_meta["lighting"]["mode"] == "environment" and view["lights"] == []
+        if np.hypot(light[0], light[1]) < 0.5:  # light mostly along the optical axis: no side to see
+            continue
+        rgb = read_channels(tmp_path / "raw" / f"rgb_{view['index']:04d}.exr")
+        lum, mask = (rgb["R"] + rgb["G"] + rgb["B"]) * (rgb["A"] > 0.99), rgb["A"] > 0.99
+        rows, cols = np.nonzero(mask)
+        weights = lum[rows, cols]
+        offset = np.array([np.average(cols, weights=weights) - cols.mean(),
+                           np.average(rows, weights=weights) - rows.mean()])
+        cosine = offset @ light[:2] / (np.linalg.norm(offset) * np.linalg.norm(light[:2]))
+        assert cosine > 0.995, (view["index"], offset, light)  # within 6 degrees (a transposed rotation: 15)
+        checked += 1
+    assert checked >= 2
