@@ -42,17 +42,29 @@ def main() -> None:
               help="Any folder tree of OBJ/PLY/GLB/OFF/STL meshes, rendered as --category; each file is "
                    "taken as +Y up with its front facing -Z (ShapeNet v2's frame) unless --up/--front say "
                    "otherwise.")
-@click.option("--category", help="Category of --meshes (name or synset).")
+@click.option("--bop", "bop_dir", type=click.Path(path_type=Path),
+              help="A BOP dataset (e.g. ycbv/: its models/, else models_eval/, with models_info.json; or that "
+                   "folder itself): obj_NNNNNN.ply models in millimetres, one category named by the dataset's "
+                   "folder (or --category), or one per object with --per-object.")
+@click.option("--per-object", is_flag=True, help="--bop: each object its own category, <dataset>_obj_NNNNNN.")
+@click.option("--category", help="Category of --meshes or --bop: a name of manifests/categories.json or of "
+              "--categories-file (its synset and COCO names), NAME=SYNSET, or any name (its folder: a "
+              "lower-case slug of it).")
+@click.option("--categories-file", type=click.Path(path_type=Path),
+              help="JSON adding categories: {\"categories\": [{\"name\", \"synset\", \"aliases\", "
+                   "\"coco_names\"}]} (synset optional: a slug of the name; coco_names: photos avoided with "
+                   "--coco-annotations).")
 @click.option("--up", type=click.Choice(options.UP_AXES), default=None,
-              help="--meshes: the files' up axis [default: y, ShapeNet's convention; z for Blender / CAD "
+              help="--meshes, --bop: the files' up axis [default: y, ShapeNet's convention; z for Blender / CAD "
                    "exports]. Each mesh is rotated into ShapeNet's frame (+Y up, front -Z) when prepared, so "
                    "cameras and NOCS treat it like a ShapeNet model.")
 @click.option("--front", type=click.Choice(options.FRONT_AXES), default=None,
-              help="--meshes: the direction the objects' fronts face in the files [default: -z with --up y "
+              help="--meshes, --bop: the direction the objects' fronts face in the files [default: -z with --up y "
                    "(ShapeNet v2: cars face -Z), -y with --up z (Blender's front view)]; must be perpendicular "
                    "to --up.")
 @click.option("--categories", default="cars,chairs,airplanes", show_default=True,
-              help="Comma-separated categories (names or synsets) for --shapenet and the embedded default.")
+              help="Comma-separated categories (names or synsets, also of --categories-file) for --shapenet "
+                   "and the embedded default.")
 @click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
 @click.option("--variant", type=click.Choice(catalog.preset_names()), default="coco", show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
@@ -109,7 +121,8 @@ def main() -> None:
 @click.option("--no-pin", is_flag=True,
               help="Do not pin each local worker to cores of its own (pinned when they fit the run's cores).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def generate(out, shapenet_dir, mesh_dir, category, up, front, categories, limit, variant, views, width, height,
+def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categories_file, up, front, categories,
+             limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds, lighting,
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
@@ -130,7 +143,8 @@ def generate(out, shapenet_dir, mesh_dir, category, up, front, categories, limit
         with warnings.catch_warnings(record=True) as caught:  # discovery's warnings: one line each
             warnings.simplefilter("always")
             chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed, background_kind,
-                            coco_annotations, split_text, split_file, up, front)
+                            coco_annotations, split_text, split_file, up, front, categories_file, bop_dir,
+                            per_object)
         for caught_warning in caught:
             click.echo(f"warning: {caught_warning.message}", err=True)
         options.check_out_apart(out, input_roots(chosen.source, backgrounds))
@@ -177,8 +191,8 @@ def generate(out, shapenet_dir, mesh_dir, category, up, front, categories, limit
 def input_roots(source: dict, backgrounds: str | None) -> list[tuple[str, Path]]:
     """The folders a run reads: mesh roots and the photo folder."""
     roots = []
-    if source.get("kind") == "meshes":
-        roots.append(("--meshes", Path(source["root"])))
+    if source.get("kind") in ("meshes", "bop"):
+        roots.append((f"--{source['kind']}", Path(source["root"])))
     for entry in source.get("roots", [source] if source.get("kind") == "shapenet" else []):
         roots.append(("--shapenet", Path(entry["root"])))
     if backgrounds and Path(backgrounds).is_dir():

@@ -203,10 +203,15 @@ def unstack(layer: ExrLayer, array: np.ndarray) -> dict[str, np.ndarray]:
 
 # ---------------------------------------------------------------- manifest records
 #
-# A manifest line (ManifestRecord) is a JSON object with: "split", "category", "synset",
-# "model_id", "views" (int), "source" (the input file of --meshes; {"kind": "shapenet", "path",
-# "root", "version"}; or {"procedural": [category, index, seed]}), "nocs" {"centre": [3], "diagonal": d}, "faces" (int), "files" {path relative to
-# OUT: {"sha256", "bytes"}}, and "warnings" (list) when there were any.
+# A manifest line (ManifestRecord) is a JSON object with: "split", "category", "synset" (the
+# category's folder: a ShapeNet synset, or a slug of a name outside manifests/categories.json),
+# "model_id", "views" (int), "source" (where the mesh came from, its root as given on the command
+# line and its path below it: {"kind": "meshes", "root", "path", "up", "front"}; {"kind": "bop",
+# "root", "path", "up", "front", "object_id", "units": "mm"}; {"kind": "shapenet", "root", "path",
+# "version"}; {"procedural": [category, index, seed]}; a bare absolute path in records made by
+# hand or before roots were recorded), "nocs" {"centre": [3], "diagonal": d}, "faces" (int),
+# "files" {path relative to OUT: {"sha256", "bytes"}}, "warnings" (list) when there were any, and
+# "id_kind" ("synset" or "slug": what "synset" is) for a category outside manifests/categories.json.
 
 MANIFEST_FIELDS = ("split", "category", "synset", "model_id", "views", "source", "nocs", "faces", "files")
 

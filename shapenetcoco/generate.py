@@ -136,6 +136,24 @@ def check_or_write_dataset(out: Path, settings: RenderSettings) -> None:
     mf.write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
+def source_of(item: MeshItem) -> str | dict:
+    """The manifest's ``source`` of an item: ``build.source_record``'s, with the fields its source
+    adds (``MeshItem.source_extra``; a BOP model: ``{"kind": "bop", ..., "object_id": 1, "units": "mm"}``)."""
+    record = source_record(item)
+    if item.source_extra and isinstance(record, dict):
+        record = {**record, **dict(item.source_extra)}
+    return record
+
+
+def item_record(item: MeshItem, record: dict) -> dict:
+    """A built instance's manifest line as the driver lists it: its ``source`` (:func:`source_of`)
+    and, for a category outside manifests/categories.json, its ``id_kind``."""
+    record = dict(record, source=source_of(item))
+    if item.id_kind is not None:
+        record["id_kind"] = item.id_kind
+    return record
+
+
 class Generator:
     """The driver of a run: prepares OUT, hands the instances to an executor, installs what
     comes back, and writes the manifest, splits and dataset.json."""
@@ -189,7 +207,7 @@ class Generator:
         mf.repair(manifest)
         mf.repair(out / contract.FAILURES)
         records: dict[str, dict] = {}
-        sources = {item.key: source_record(item) for item in self.items}
+        sources = {item.key: source_of(item) for item in self.items}
         for record in mf.read_lines(manifest):
             key = contract.record_key(record)
             if key in sources and record.get("source") != sources[key]:
@@ -239,11 +257,11 @@ class Generator:
             self.summary.warnings += 1
             tqdm.write(message, file=sys.stderr)
 
-    def install(self, built: Built) -> None:
+    def install(self, built: Built, item: MeshItem | None = None) -> None:
         """Move a built instance into place and list it: the only writer of the manifest."""
         t0 = time.perf_counter()
         partial = Path(built.partial)
-        record = built.record
+        record = built.record if item is None else item_record(item, built.record)
         key = contract.record_key(record)
         source = partial / "source"
         final = self.out / contract.instance_rel(record["split"], key)
@@ -293,7 +311,9 @@ class Generator:
                                         "space and run the same command again to finish the job")
             return
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
-                  "source": source_record(item), "reason": failure_reason(exc)}
+                  "source": source_of(item), "reason": failure_reason(exc)}
+        if item.id_kind is not None:
+            record["id_kind"] = item.id_kind
         with self.lock:
             self.summary.failed += 1
             self.summary.failures.append(record)
@@ -337,7 +357,7 @@ class Generator:
         def on_result(item: MeshItem, built: Built | None, exc: BaseException | None) -> None:
             if exc is None:
                 try:
-                    self.install(built)
+                    self.install(built, item)
                 except Exception as install_error:
                     exc = install_error
             if exc is not None:
@@ -423,6 +443,10 @@ def write_index(out: Path, records: list[dict], dataset: dict) -> None:
               "per_category": {}}
     for r in records:
         counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
+    # categories outside manifests/categories.json: their folder id and what it is (README "Your own objects")
+    own = {r["category"]: {"synset": r["synset"], "id_kind": r["id_kind"]} for r in records if "id_kind" in r}
+    if own:
+        dataset = dict(dataset, categories=dict(sorted(own.items())))
     if not (out / contract.FAILURES).exists():  # a merge: its shards had no failures
         mf.write_atomic(out / contract.FAILURES, "")
     mf.write_atomic(out / contract.DATASET_JSON, json.dumps(dict(dataset, counts=counts), indent=1,

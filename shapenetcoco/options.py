@@ -196,13 +196,13 @@ DEFAULT_FRONT = {"y": "-z", "z": "-y"}  # ShapeNet v2's frame; Blender's (front 
 
 
 def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, str] | None:
-    """(up, front) of ``--up``/``--front`` for a ``--meshes`` source (defaults: y and ShapeNet
-    v2's -z; with ``--up z``: -y); None for the other sources, which are in ShapeNet's frame."""
+    """(up, front) of ``--up``/``--front`` for a ``--meshes`` or ``--bop`` source (defaults: y and
+    ShapeNet v2's -z; with ``--up z``: -y); None for the other sources, in ShapeNet's frame."""
     if not meshes:
         for arg, value in (("--up", up), ("--front", front)):
             if value is not None:
-                raise ArgError(arg, "only for --meshes (ShapeNet and the embedded default are in ShapeNet's "
-                               "frame already)")
+                raise ArgError(arg, "only for --meshes and --bop (ShapeNet and the embedded default are in "
+                               "ShapeNet's frame already)")
         return None
     up = "y" if up is None else str(up).lower().lstrip("+")
     if up not in UP_AXES:

@@ -82,9 +82,10 @@ def mesh_folder(tmp_path) -> Path:
     (["--shard", "4/4"], "--shard: expected 0 <= I < N, got '4/4'"),
     (["--ray-address", "auto"], "--ray-address: only with --executor ray"),
     (["--limit", "0"], "--limit: must be >= 1, got 0"),
-    (["--up", "z"], "--up: only for --meshes (ShapeNet and the embedded default are in ShapeNet's frame already)"),
-    (["--front", "+x"], "--front: only for --meshes (ShapeNet and the embedded default are in ShapeNet's frame "
-                        "already)"),
+    (["--up", "z"], "--up: only for --meshes and --bop (ShapeNet and the embedded default are in ShapeNet's "
+                    "frame already)"),
+    (["--front", "+x"], "--front: only for --meshes and --bop (ShapeNet and the embedded default are in "
+                        "ShapeNet's frame already)"),
     (["--meshes", "MESHES", "--category", "chairs", "--up", "z", "--front", "-z"],
      "--front: -z is along --up z; the front must be perpendicular to up (e.g. -y)"),
     (["--meshes", "MESHES", "--category", "chairs", "--front", "+y"],

@@ -55,6 +55,12 @@ class MeshItem:
     # --meshes: (up, front) axes of the file ("y"/"z", "-z"/"+x"/...), rotated into ShapeNet's
     # frame when the mesh is prepared (meshprep.to_shapenet_frame); None: used as it is
     orientation: tuple[str, str] | None = None
+    # a category outside manifests/categories.json: what ``synset`` is, "synset" (a WordNet offset)
+    # or "slug" (of the category's name), recorded as the manifest line's "id_kind"; None: the table's
+    id_kind: str | None = None
+    # (key, value) pairs the manifest's "source" gets besides those of build.source_record, e.g.
+    # (("kind", "bop"), ("object_id", 1), ("units", "mm")) for a BOP model (generate.source_of)
+    source_extra: tuple[tuple[str, object], ...] = ()
 
     @property
     def key(self) -> str:

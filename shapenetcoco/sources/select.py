@@ -34,7 +34,8 @@ class Selection:
     warnings: list[str]
 
 
-def parse_shapenet(values, cats: list[catalog.Category]) -> list[tuple[list[catalog.Category], Path]]:
+def parse_shapenet(values, cats: list[catalog.Category], extra: tuple[catalog.Category, ...] = ()
+                   ) -> list[tuple[list[catalog.Category], Path]]:
     """``--shapenet`` values (each ``DIR`` or ``CATEGORIES=DIR``) -> [(categories, root)], in the
     order of ``cats``' first category of each root; every category of ``cats`` has exactly one root.
 
@@ -49,7 +50,7 @@ def parse_shapenet(values, cats: list[catalog.Category]) -> list[tuple[list[cata
         found, unknown = [], []
         for name in names:
             try:
-                found.append(catalog.resolve_category(name))
+                found.append(catalog.resolve_category(name, extra))
             except ValueError:
                 unknown.append(name)
         if not found:
@@ -69,7 +70,7 @@ def parse_shapenet(values, cats: list[catalog.Category]) -> list[tuple[list[cata
         raise ArgError("--shapenet", f"at most one plain DIR (got {plain[0]!r} and {plain[1]!r}); "
                        "map the others with CATEGORIES=DIR")
     requested = {c.synset for c in cats}
-    outside = [catalog.resolve_category(s).name for s in root_of if s not in requested]
+    outside = [catalog.resolve_category(s, extra).name for s in root_of if s not in requested]
     if outside:
         raise ArgError("--shapenet", f"{outside[0]} is mapped but not in --categories "
                        f"({', '.join(c.name for c in cats)})")
@@ -130,12 +131,87 @@ def portable(item: MeshItem, root: Path, orient: tuple[str, str] | None = None) 
                                orientation=orient)
 
 
+def tagged(items: list[MeshItem], cats: list[catalog.Category]) -> list[MeshItem]:
+    """``items`` with the ``id_kind`` of their category (None for the table's categories)."""
+    kind = {c.synset: None if c.builtin else c.id_kind for c in cats}
+    return [dataclasses.replace(i, id_kind=kind.get(i.synset)) for i in items]
+
+
+def category_source(cat: catalog.Category) -> dict:
+    """What dataset.json's ``source`` says of the one category of a ``--meshes`` or ``--bop`` run:
+    its name, and for a category outside manifests/categories.json its folder id and what that is."""
+    fields = {"category": cat.name}
+    if not cat.builtin:
+        fields.update(synset=cat.synset, id_kind=cat.id_kind)
+    return fields
+
+
+def read_categories_file(categories_file) -> tuple[catalog.Category, ...]:
+    """The categories a ``--categories-file`` adds (none without one)."""
+    if categories_file is None:
+        return ()
+    if not Path(categories_file).is_file():
+        raise ArgError("--categories-file", f"{categories_file} is not a file")
+    try:
+        return catalog.load_categories_file(categories_file)
+    except ValueError as exc:
+        raise ArgError("--categories-file", str(exc)) from None
+
+
+def the_category(category, extra, option: str, example: str) -> catalog.Category:
+    """The category of ``--category`` (any name, ``NAME=SYNSET``, or one of the table or of
+    ``--categories-file``), required by ``option``."""
+    if not category:
+        raise ArgError("--category", f"required with {option} (e.g. --category {example})")
+    try:
+        return catalog.category_for(category, extra)
+    except ValueError as exc:
+        raise ArgError("--category", str(exc)) from None
+
+
+def bop_source(bop_dir, category, extra, per_object: bool, limit, orient) -> tuple[list, list, dict]:
+    """(items, categories, source description) of ``--bop DIR`` (sources/bop.py): one category
+    for the dataset (``--category``, default: the dataset's folder name), or one per object."""
+    from . import bop
+
+    try:
+        found = bop.open_models(Path(bop_dir))
+    except bop.BopError as exc:
+        raise ArgError("--bop", str(exc)) from None
+    if per_object:
+        if category:
+            raise ArgError("--category", "not with --per-object (each object is its own category, "
+                           f"{found.dataset}_obj_NNNNNN)")
+        prefix = found.dataset.replace("=", "_")
+        try:
+            cats = {i: catalog.category_for(f"{prefix}_{found.model_id(i)}", extra) for i in found.info}
+        except ValueError as exc:
+            raise ArgError("--bop", f"dataset name {found.dataset!r}: {exc}") from None
+        if len({c.synset for c in cats.values()}) != len(cats):
+            raise ArgError("--categories-file", "gives two objects of the --bop dataset one category")
+        items = bop.list_models(found, cats.__getitem__, limit)
+        fields = {"per_object": True}
+    else:
+        cat = the_category(category or found.dataset.replace("=", "_"), extra, "--bop", found.dataset)
+        cats = {i: cat for i in found.info}
+        items = bop.list_models(found, lambda _: cat, limit)
+        fields = category_source(cat)
+    root = Path(bop_dir)
+    items = [portable(item, root, orient) for item in items]
+    categories = list({c.synset: c for c in cats.values()}.values())
+    models = found.models.relative_to(root).as_posix() if found.models != root else "."
+    return items, categories, {"kind": "bop", "root": str(root), "models": models, "dataset": found.dataset,
+                               "units": bop.UNITS, **fields, "up": orient[0], "front": orient[1]}
+
+
 def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=None,
-               front=None) -> tuple[list, list, dict]:
-    """(items, categories, source description) of ``--shapenet``, ``--meshes`` or the embedded default.
+               front=None, categories_file=None, bop_dir=None, per_object=False) -> tuple[list, list, dict]:
+    """(items, categories, source description) of ``--shapenet``, ``--meshes``, ``--bop`` or the
+    embedded default.
 
     ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`);
-    ``up``/``front``: the ``--meshes`` axes (``options.orientation``). Roots are recorded as given.
+    ``up``/``front``: the ``--meshes``/``--bop`` axes (``options.orientation``); ``categories_file``:
+    a ``--categories-file`` adding categories. Roots are recorded as given.
     """
     if limit is not None and limit < 1:
         raise ArgError("--limit", f"must be >= 1, got {limit}")
@@ -144,8 +220,17 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
     shapenet_dir = list(shapenet_dir) if shapenet_dir else None
     if shapenet_dir is not None and mesh_dir is not None:
         raise ArgError("--shapenet", "give either --shapenet or --meshes, not both")
-    orient = orientation(up, front, mesh_dir is not None)
+    if bop_dir is not None and (shapenet_dir is not None or mesh_dir is not None):
+        raise ArgError("--bop", f"give only one of --bop, --meshes and --shapenet (got --bop and "
+                       f"{'--meshes' if mesh_dir is not None else '--shapenet'})")
+    if per_object and bop_dir is None:
+        raise ArgError("--per-object", "only with --bop")
+    orient = orientation(up, front, mesh_dir is not None or bop_dir is not None)
+    extra = read_categories_file(categories_file)
     items: list[MeshItem] = []
+    if bop_dir is not None:
+        items, cats, source = bop_source(bop_dir, category, extra, per_object, limit, orient)
+        return tagged(items, cats), cats, source
     if mesh_dir is not None:
         try:
             is_dir = Path(mesh_dir).is_dir()
@@ -155,12 +240,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
             raise ArgError("--meshes", f"{mesh_dir} is not a folder")
         if meshfolder.is_dataset(Path(mesh_dir)):
             raise ArgError("--meshes", f"{mesh_dir} is a shapenetcoco dataset (output), not a folder of meshes")
-        if not category:
-            raise ArgError("--category", "required with --meshes (e.g. --category chairs)")
-        try:
-            cat = catalog.resolve_category(category)
-        except ValueError as exc:
-            raise ArgError("--category", str(exc)) from None
+        cat = the_category(category, extra, "--meshes", "chairs")
         root = Path(mesh_dir)
         try:
             items = meshfolder.list_models(root, cat, limit)
@@ -168,22 +248,22 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
             raise ArgError("--meshes", str(exc)) from None
         if not items:
             raise ArgError("--meshes", f"no mesh files ({', '.join(sorted(meshfolder.MESH_SUFFIXES))}) in {mesh_dir}")
-        items = [portable(item, root, orient) for item in items]
-        return items, [cat], {"kind": "meshes", "root": str(root), "category": cat.name,
+        items = tagged([portable(item, root, orient) for item in items], [cat])
+        return items, [cat], {"kind": "meshes", "root": str(root), **category_source(cat),
                               "up": orient[0], "front": orient[1]}
     try:
-        cats = [catalog.resolve_category(c) for c in categories.split(",") if c.strip()]
+        cats = [catalog.resolve_category(c, extra) for c in categories.split(",") if c.strip()]
     except ValueError as exc:
         raise ArgError("--categories", str(exc)) from None
     cats = list({c.synset: c for c in cats}.values())  # "cars,car" is one category
     if not cats:
         raise ArgError("--categories", "no category given")
     if shapenet_dir is not None:
-        items, source = shapenet_source(parse_shapenet(shapenet_dir, cats), cats, limit)
-        return items, cats, source
+        items, source = shapenet_source(parse_shapenet(shapenet_dir, cats, extra), cats, limit)
+        return tagged(items, cats), cats, source
     known = catalog.procedural_names()
     for cat in cats:
-        if cat.name not in known:
+        if cat.name not in known or cat.synset != catalog.categories()[cat.name].synset:
             raise ArgError("--categories", f"the embedded default has only {', '.join(known)}; "
                            f"use --shapenet or --meshes for {cat.name}")
     from . import procedural
@@ -193,7 +273,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
         for index in range(n):
             items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
                                   procedural=(cat.name, index, seed)))
-    return items, cats, {"kind": "procedural"}
+    return tagged(items, cats), cats, {"kind": "procedural"}
 
 
 def open_backgrounds(kind: str, coco_annotations, cats: list) -> object:
@@ -208,9 +288,13 @@ def open_backgrounds(kind: str, coco_annotations, cats: list) -> object:
     if coco_annotations is not None and kind in BUILTIN_BACKGROUNDS:
         raise ArgError("--coco-annotations", "needs --backgrounds with a COCO images folder")
     try:
-        if coco_annotations is not None:
-            return {c.name: bgmod.open_source(kind, coco_annotations=coco_annotations,
-                                              exclude_names=c.coco_names) for c in cats}
+        if coco_annotations is not None:  # one source per set of names avoided (BOP: many categories)
+            opened: dict[tuple[str, ...], object] = {}
+            for c in cats:
+                if c.coco_names not in opened:
+                    opened[c.coco_names] = bgmod.open_source(kind, coco_annotations=coco_annotations,
+                                                             exclude_names=c.coco_names)
+            return {c.name: opened[c.coco_names] for c in cats}
         return None if kind == "white" else bgmod.open_source(kind)
     except bgmod.BackgroundError as exc:
         raise ArgError("--backgrounds", str(exc)) from None
@@ -272,10 +356,12 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
 
 
 def select(shapenet_dir, mesh_dir, category, categories, limit, seed, backgrounds, coco_annotations,
-           split_text, split_file, up=None, front=None) -> Selection:
+           split_text, split_file, up=None, front=None, categories_file=None, bop_dir=None,
+           per_object=False) -> Selection:
     """Everything ``generate`` renders, checked, in the order of the options' errors."""
     parse_fractions(split_text)  # before scanning a large source tree
-    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up, front)
+    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up, front,
+                                     categories_file, bop_dir, per_object)
     background = open_backgrounds(backgrounds, coco_annotations, cats)
     items, split_of, split, warnings = assign_splits(items, split_text, split_file)
     return Selection(items, cats, split_of, background, source, split, warnings)

@@ -14,7 +14,7 @@ import os
 import stat
 from pathlib import Path
 
-from .. import contract
+from .. import catalog, contract
 from .report import Report
 
 UNSAFE = "_verify_unsafe"  # set on a manifest record that names paths outside the dataset
@@ -136,10 +136,44 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
             report.add(f"splits/{members[key][0]}.txt", "structure",
                        f"{key} is in split {members[key][0]} but the manifest says {record['split']}")
     check_folders(out, listed, report)
+    check_categories(meta, records, report)
     counts = meta.get("counts") if meta is not None else None
     if isinstance(counts, dict) and counts.get("instances") not in (None, len(records)):
         report.add("dataset.json", "structure",
                    f"counts.instances is {meta['counts']['instances']} but the manifest lists {len(records)}")
+
+
+def check_categories(meta: dict | None, records: list[dict], report: Report) -> None:
+    """Categories outside manifests/categories.json (records with ``id_kind``): the folder id is
+    what ``id_kind`` says (a synset: 8 digits; a slug: ``catalog.slug`` of itself), one category
+    per folder, and dataset.json's ``categories`` names the same."""
+    own: dict[str, dict] = {}
+    folder_of: dict[str, str] = {}
+    for record in records:
+        name, synset, kind = record.get("category"), record.get("synset"), record.get("id_kind")
+        if folder_of.setdefault(str(synset), str(name)) != str(name):
+            report.add("manifest.jsonl", "structure", f"{synset}/ holds two categories: "
+                       f"{folder_of[str(synset)]!r} and {name!r}")
+        if "id_kind" not in record:
+            continue
+        if kind == "synset":
+            good = isinstance(synset, str) and bool(catalog.SYNSET.match(synset))
+        elif kind == "slug":
+            try:
+                good = isinstance(synset, str) and catalog.slug(synset) == synset
+            except ValueError:
+                good = False
+        else:
+            report.add("manifest.jsonl", "structure", f"{contract.record_key(record)}: id_kind {kind!r} is "
+                       f"not one of {', '.join(catalog.ID_KINDS)}")
+            continue
+        if not good:
+            report.add("manifest.jsonl", "structure", f"{contract.record_key(record)}: {synset!r} is not a "
+                       f"{kind} (id_kind)")
+        own[str(name)] = {"synset": synset, "id_kind": kind}
+    if meta is not None and (meta.get("categories") or {}) != own:
+        report.add("dataset.json", "structure", f"categories {meta.get('categories')!r} do not match the "
+                   f"manifest's categories outside the table ({own!r})")
 
 
 def foreign_message(name: str) -> str:
