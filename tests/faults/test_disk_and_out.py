@@ -33,14 +33,17 @@ def tmpfs(path: Path, size: str, readonly: bool = False):
 def test_disk_full_stops_then_resumes(tmp_path, workers):
     full = tmp_path / "full"
     run_cli("generate", full, *ARGS, check=0)
-    with tmpfs(tmp_path / "small", "3m") as disk:
+    size = sum(p.stat().st_size for p in full.rglob("*") if p.is_file())
+    # 1.3x the finished dataset: room for the first instance and its raw renders (about 3x an
+    # instance's files), not for all of them: the disk fills mid-run
+    with tmpfs(tmp_path / "small", f"{int(1.3 * size) // 1024}k") as disk:
         out = disk / "out"
         result = run_cli("generate", out, *ARGS, "--workers", workers)
         assert result.returncode == 3, result.stderr
         assert "full" in result.stderr and "run the same command again" in result.stderr
         listed = instances(out)
         # one worker fills the disk mid-run; two building side by side may fill it before either is done
-        assert (1 if workers == "1" else 0) <= len(listed) < 6
+        assert (1 if workers == "1" else 0) <= len(listed) < 6, (size, result.stderr)
         for record in listed:  # nothing half-written is listed
             folder = out / record["split"] / record["synset"] / record["model_id"]
             assert len(list(folder.iterdir())) == len(VIEW_FILES) * record["views"]
