@@ -94,6 +94,34 @@ def test_any_number_of_views():
             assert single(torch.rand(2, 3, h, w)).shape == (2, 11, h, w)
 
 
+@pytest.mark.parametrize("pe,pe_at", [("scaled", "all"), ("subtract", "bottleneck"), ("subtract", "decoder")])
+def test_multiview_variants_equivariant(pe, pe_at):
+    torch.manual_seed(0)
+    net = nets.MultiViewSegNet(width=0.125, pe=pe, pe_at=pe_at, alpha_init=0.5).train()
+    net.net.decoder[-1][-1].reset_parameters()
+    x = torch.rand(1, 4, 3, 24, 32)
+    perm = torch.tensor([2, 0, 3, 1])
+    with torch.no_grad():
+        assert torch.allclose(net(x)[:, perm], net(x[:, perm]), atol=1e-5)
+        y = x.clone()
+        y[:, 0] = torch.rand(1, 3, 24, 32)
+        assert (net(y)[:, 1:] - net(x)[:, 1:]).abs().max() > 1e-4      # the views exchange information
+    assert nets.pe_sites("all") == list(range(9)) and nets.pe_sites("bottleneck") == [4, 5]
+
+
+def test_multiview_without_exchange_is_the_single_view_net():
+    """alpha = 0 (or pe = none) with BatchNorm's running averages: exactly SegNet on each view."""
+    torch.manual_seed(0)
+    single = nets.SegNet(width=0.125).eval()
+    for kw in (dict(pe="scaled", alpha_init=0.0), dict(pe="none")):
+        multi = nets.MultiViewSegNet(width=0.125, set_norm=False, **kw).eval()
+        multi.net.load_state_dict(single.state_dict())
+        x = torch.rand(2, 3, 3, 24, 32)
+        with torch.no_grad():
+            assert torch.allclose(multi(x), single(x.reshape(6, 3, 24, 32)).reshape(2, 3, 11, 24, 32),
+                                  atol=1e-5)
+
+
 def test_segnet_full_width_layout():
     net = nets.SegNet(width=1.0)
     convs = [m for m in net.encoder.modules() if isinstance(m, torch.nn.Conv2d)]
@@ -300,6 +328,34 @@ def test_resume_equals_uninterrupted(tiny, tmp_path):
     r3 = invoke(*base[:-5], "--size", "64x48", "--width-mult", "0.125", "--no-progress",
                 "--out", tmp_path / "b", "--epochs", 3)
     assert r3.exit_code == 2 and "other settings" in r3.output
+
+
+def test_pool_views_init_and_old_configs(tiny, tmp_path):
+    """pool_views limits the training views; init copies a single-view run into a multi-view
+    one; checkpoints without the multi-view options load with their defaults."""
+    from dataclasses import asdict
+
+    from shapenetcoco.model.train import build_model, init_from_single, model_from_checkpoint, training_instances
+
+    base = dict(data=str(tiny), category="cars", width_px=32, height_px=24, width=0.125, epochs=1,
+                progress=False)
+    insts = training_instances(TrainConfig(out="x", pool_views=2, **base))
+    assert insts and all(inst.views == [0, 1] for inst in insts)
+    assert all(len(inst.views) == 5 for inst in training_instances(TrainConfig(out="x", **base)))
+    single = train(TrainConfig(out=str(tmp_path / "s"), pool_views=2, **base), echo=lambda *_: None)
+    multi_cfg = TrainConfig(out=str(tmp_path / "m"), mode="multi", views=2, pool_views=2, pe="scaled",
+                            alpha_init=0.0, init=str(tmp_path / "s"), **base)
+    m = build_model(asdict(multi_cfg))
+    init_from_single(m, tmp_path / "s")
+    assert torch.equal(m.net.encoder[0][0][0].weight, single["model"]["encoder.0.0.0.weight"])
+    ckpt = train(multi_cfg, echo=lambda *_: None)
+    assert ckpt["config"]["pe"] == "scaled" and len(ckpt["history"]) == 1
+    old = {**ckpt, "config": {k: v for k, v in ckpt["config"].items()
+                              if k not in ("pe", "pe_at", "alpha_init", "set_norm", "pool_views", "init")}}
+    old["model"] = nets.MultiViewSegNet(width=0.125).state_dict()
+    assert isinstance(model_from_checkpoint(old), nets.MultiViewSegNet)
+    with pytest.raises(ValueError):
+        TrainConfig(out="x", mode="multi", views=5, pool_views=2, **base).check()
 
 
 def test_train_eval_predict_cli(tiny, tmp_path):

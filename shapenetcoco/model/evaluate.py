@@ -124,9 +124,10 @@ def _mean(values: list[float]) -> float | None:
 
 def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, split: str = "test",
              threshold: float = THRESHOLD, max_points: int = 8000, seed: int = 0, device: str = "auto",
-             limit: int | None = None, progress: bool = False, echo=print) -> dict:
+             limit: int | None = None, progress: bool = False, echo=print, cameras: bool = True) -> dict:
     """Chamfer x100 per view count for each checkpoint (and the ground-truth union), and
-    the DLT camera errors; the returned dict is what ``model eval`` writes as JSON."""
+    the DLT camera errors (unless ``cameras`` is False); the returned dict is what
+    ``model eval`` writes as JSON."""
     dev = pick_device(device)
     loaded = []
     for path in checkpoints:
@@ -160,7 +161,7 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
             size = (cfg["width_px"], cfg["height_px"])
             items = [load_view(inst.folder, v, size, cfg["source"]) for v in views]
             rgb = np.stack([it_["rgb"] for it_ in items])
-            if r == 0:      # the DLT on the true maps at the (first) network's resolution
+            if r == 0 and cameras:      # the DLT on the true maps at the (first) network's resolution
                 for item in items:
                     t = item["target"]
                     err = camera_errors(t[NOCS_00], t[MASK_00] > 0.5, item["K"], item["world_to_camera"],
@@ -178,9 +179,10 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
                     pred = predict_views(model, "multi", rgb[:k], dev)
                     clouds = [readout(p, threshold, cfg["loss"]) for p in pred]
                     res[str(k)] = chamfer_x100(np.concatenate(clouds), ref, max_points, seed + 1)
-                pred = predict_views(model, "multi", rgb[:max(ks)], dev) if ks else pred
+                if cameras:
+                    pred = predict_views(model, "multi", rgb[:max(ks)], dev) if ks else pred
             row["per_instance"].append(res)
-            for j, item in enumerate(items[:len(pred)]):
+            for j, item in enumerate(items[:len(pred)] if cameras else []):
                 fg = foreground(pred[j], "00", threshold, cfg["loss"])
                 err = camera_errors(pred[j][NOCS_00], fg, item["K"], item["world_to_camera"], item["nocs"],
                                     seed=seed + n)

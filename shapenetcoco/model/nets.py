@@ -14,6 +14,9 @@ so any size from 32x24 up works.
 and each decoder block but the last, the mean over the views of the feature
 map is subtracted (the paper's average pool-subtract; the non-linearity is the
 next block's). Permuting the views permutes the outputs, any number of views.
+Options for ablations (docs/experiments/table2.md): ``pe="scaled"`` subtracts a
+learned per-channel fraction of the mean, ``pe="none"`` mixes nothing, and
+``pe_at`` picks the mix points.
 Its batch normalisation uses the statistics of each set of views, in training
 and at test time alike (``SetBatchNorm2d``): with one set per batch, as the
 paper trains, that is exactly BatchNorm's training behaviour, while running
@@ -113,23 +116,66 @@ class SegNet(nn.Module):
         return x
 
 
-def pool_subtract(features: torch.Tensor, batch: int, views: int) -> torch.Tensor:
-    """(B*V, C, h, w) -> the same minus the mean over the V views of each set."""
+def pool_subtract(features: torch.Tensor, batch: int, views: int, alpha: torch.Tensor | None = None) -> torch.Tensor:
+    """(B*V, C, h, w) -> the same minus the mean over the V views of each set (times
+    ``alpha`` (C,) per channel, if given)."""
     f = features.reshape(batch, views, *features.shape[1:])
-    return (f - f.mean(dim=1, keepdim=True)).reshape(features.shape)
+    mean = f.mean(dim=1, keepdim=True)
+    if alpha is not None:
+        mean = mean * alpha.view(1, 1, -1, 1, 1)
+    return (f - mean).reshape(features.shape)
+
+
+PE_KINDS = ("subtract", "scaled", "none")
+PE_PLACES = ("all", "encoder", "decoder", "bottleneck")
+
+
+def pe_sites(place: str, blocks: int = 5) -> list[int]:
+    """Indices of the mix points of ``SegNet.forward`` (0..blocks-1: after encoder
+    block k; blocks..2*blocks-2: after decoder block j) where the views are mixed.
+    ``all`` (the paper, SetSegNet): every one; ``encoder`` / ``decoder``: only those;
+    ``bottleneck``: after the last encoder block and the first decoder block."""
+    if place == "all":
+        return list(range(2 * blocks - 1))
+    if place == "encoder":
+        return list(range(blocks))
+    if place == "decoder":
+        return list(range(blocks, 2 * blocks - 1))
+    if place == "bottleneck":
+        return [blocks - 1, blocks]
+    raise ValueError(f"pe_at must be one of {', '.join(PE_PLACES)}, got {place!r}")
 
 
 class MultiViewSegNet(nn.Module):
-    """(B, V, 3, H, W) -> (B, V, 11, H, W), permutation equivariant in V, any V >= 1."""
+    """(B, V, 3, H, W) -> (B, V, 11, H, W), permutation equivariant in V, any V >= 1.
+
+    ``pe``: ``subtract`` (the paper: f - mean over the views), ``scaled`` (f - alpha * mean,
+    alpha learned per channel and layer, starting at ``alpha_init``: 1 is the paper's layer,
+    0 the single-view network), ``none`` (no exchange: the single-view network with set
+    normalisation, a control). ``pe_at``: where (``pe_sites``)."""
 
     def __init__(self, in_channels: int = 3, out_channels: int = 11, width: float = 1.0, config=VGG16,
-                 set_norm: bool = True):
+                 set_norm: bool = True, pe: str = "subtract", pe_at: str = "all", alpha_init: float = 1.0):
         super().__init__()
+        if pe not in PE_KINDS:
+            raise ValueError(f"pe must be one of {', '.join(PE_KINDS)}, got {pe!r}")
         self.net = SegNet(in_channels, out_channels, width, config,
                           norm=SetBatchNorm2d if set_norm else nn.BatchNorm2d)
         self.set_norm = set_norm
         self.width = width
         self.out_channels = out_channels
+        self.pe = pe
+        self.pe_at = pe_at
+        n = len(config)
+        self.sites = set(pe_sites(pe_at, n)) if pe != "none" else set()
+        chans = widths(width, config)
+        # channels at each mix point: encoder block k -> chans[k]; decoder block j (k = n-1-j) -> chans[k-1]
+        site_chans = chans + [chans[n - 2 - j] for j in range(n - 1)]
+        if pe == "scaled":
+            self.alpha = nn.ParameterList([nn.Parameter(torch.full((site_chans[i],), float(alpha_init)))
+                                           for i in range(2 * n - 1)])
+        else:
+            self.alpha = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 5:
@@ -138,20 +184,30 @@ class MultiViewSegNet(nn.Module):
         norms = [m for m in self.net.modules() if isinstance(m, SetBatchNorm2d)]
         for m in norms:
             m.views = v
+        calls = [0]     # mix points in SegNet.forward order (pe_sites)
+
+        def mix(f: torch.Tensor) -> torch.Tensor:
+            i = calls[0]
+            calls[0] += 1
+            if i not in self.sites:
+                return f
+            return pool_subtract(f, b, v, self.alpha[i] if self.alpha is not None else None)
+
         try:
-            y = self.net(x.reshape(b * v, *x.shape[2:]), mix=lambda f: pool_subtract(f, b, v))
+            y = self.net(x.reshape(b * v, *x.shape[2:]), mix=mix)
         finally:
             for m in norms:
                 m.views = None
         return y.reshape(b, v, *y.shape[1:])
 
 
-def build(mode: str, width: float) -> nn.Module:
-    """``single`` -> SegNet, ``multi`` -> MultiViewSegNet."""
+def build(mode: str, width: float, set_norm: bool = True, pe: str = "subtract", pe_at: str = "all",
+          alpha_init: float = 1.0) -> nn.Module:
+    """``single`` -> SegNet, ``multi`` -> MultiViewSegNet (with its options)."""
     if mode == "single":
         return SegNet(width=width)
     if mode == "multi":
-        return MultiViewSegNet(width=width)
+        return MultiViewSegNet(width=width, set_norm=set_norm, pe=pe, pe_at=pe_at, alpha_init=alpha_init)
     raise ValueError(f"mode must be single or multi, got {mode!r}")
 
 

@@ -58,6 +58,13 @@ class TrainConfig:
     progress: bool = True
     cache: bool = True
     save_every: int = 1           # epochs between checkpoints (and always after the last)
+    # multi-view network options (nets.MultiViewSegNet) and data ablations
+    pe: str = "subtract"          # subtract (paper) | scaled (f - alpha * mean, alpha learned) | none
+    pe_at: str = "all"            # all (paper) | encoder | decoder | bottleneck
+    alpha_init: float = 1.0       # pe=scaled: the starting alpha (1: the paper's layer, 0: no exchange)
+    set_norm: bool = True         # multi: each set's own BN statistics (False: BatchNorm's running averages)
+    pool_views: int | None = None  # train on only the first N views of each instance (None: all)
+    init: str | None = None       # start a multi-view run from a single-view checkpoint's weights
 
     def check(self) -> None:
         if self.mode not in ("single", "multi"):
@@ -77,6 +84,16 @@ class TrainConfig:
             raise ConfigError("--size: at least 32x24 (five 2x2 pools)")
         if not (self.lr > 0) or not (self.width > 0):
             raise ConfigError("--lr and --width-mult must be > 0")
+        if self.pe not in nets.PE_KINDS:
+            raise ConfigError(f"pe: must be one of {', '.join(nets.PE_KINDS)}, got {self.pe!r}")
+        if self.pe_at not in nets.PE_PLACES:
+            raise ConfigError(f"pe_at: must be one of {', '.join(nets.PE_PLACES)}, got {self.pe_at!r}")
+        if self.pool_views is not None and self.pool_views < 1:
+            raise ConfigError("pool_views: must be >= 1")
+        if self.mode == "multi" and self.pool_views is not None and self.pool_views < self.views:
+            raise ConfigError("pool_views: at least --views")
+        if self.init is not None and self.mode != "multi":
+            raise ConfigError("init: only for a multi-view run (from a single-view checkpoint)")
 
     @property
     def size(self) -> tuple[int, int]:
@@ -130,15 +147,43 @@ def load_checkpoint(path: str | Path, device="cpu") -> dict:
     return torch.load(path, map_location=device, weights_only=False)
 
 
+NET_OPTIONS = ("set_norm", "pe", "pe_at", "alpha_init")
+
+
+def build_model(cfg: dict) -> torch.nn.Module:
+    """The network of a config (dict; options missing from older checkpoints take their defaults)."""
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    return nets.build(cfg["mode"], cfg["width"], **{k: cfg.get(k, defaults[k]) for k in NET_OPTIONS})
+
+
 def model_from_checkpoint(ckpt: dict, device="cpu") -> torch.nn.Module:
     cfg = ckpt["config"]
-    model = nets.build(cfg["mode"], cfg["width"])
+    model = build_model(cfg)
     model.load_state_dict(ckpt["model"])
     return model.to(device).eval()
 
 
 def _config_diff(old: dict, new: dict) -> list[str]:
-    return [k for k in new if k not in RESUMABLE and old.get(k) != new[k]]
+    defaults = {f.name: f.default for f in fields(TrainConfig)}
+    return [k for k in new if k not in RESUMABLE and old.get(k, defaults.get(k)) != new[k]]
+
+
+def init_from_single(model: torch.nn.Module, path: str | Path) -> None:
+    """Copy a single-view checkpoint's SegNet weights (and BN statistics) into a multi-view network."""
+    ckpt = load_checkpoint(path)
+    if ckpt["config"]["mode"] != "single" or ckpt["config"]["width"] != model.width:
+        raise ConfigError(f"init: {path} is not a single-view run of width x{model.width}")
+    model.net.load_state_dict(ckpt["model"])
+
+
+def training_instances(cfg: TrainConfig):
+    """The training split (at most ``limit`` instances), each with only its first
+    ``pool_views`` views where that is set."""
+    instances = list_instances(cfg.data, "train", cfg.category)[:cfg.limit]
+    if cfg.pool_views is not None:
+        for inst in instances:
+            inst.views = inst.views[:cfg.pool_views]
+    return instances
 
 
 def run_epoch(model, loader, loss_fn, opt=None, device="cpu", progress=None) -> dict:
@@ -175,7 +220,10 @@ def train(cfg: TrainConfig, echo=print) -> dict:
         raise ConfigError(f"DATA: no training instances of {cfg.category or 'any category'} in {cfg.data}")
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    model = nets.build(cfg.mode, cfg.width).to(device)
+    model = build_model(asdict(cfg))
+    if cfg.init is not None:
+        init_from_single(model, cfg.init)
+    model = model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history: list[dict] = []
     start = 0
@@ -196,7 +244,7 @@ def train(cfg: TrainConfig, echo=print) -> dict:
     if start >= cfg.epochs:
         echo(f"already trained for {start} epochs (asked {cfg.epochs})")
         return {"config": asdict(cfg), "epoch": start, "model": model.state_dict(), "history": history}
-    train_instances = list_instances(cfg.data, "train", cfg.category)[:cfg.limit]
+    train_instances = training_instances(cfg)
     loader = make_loader(cfg, "train", shuffle=True, instances=train_instances)
     val = make_loader(cfg, "val", shuffle=False)
     loss_fn = losses.get(cfg.loss)
