@@ -1,22 +1,34 @@
-"""Seconds per view, split by phase, against a naive baseline measured in the same run.
+"""Seconds per view, split by phase: the preset now, as it was before the speed work, a naive
+baseline, and an Embree all-hits ray cast of the same pixel rays, all in the same run.
 
-    python benchmarks/view_phases.py --views 5            # 640x480, coco preset quality
+    python benchmarks/view_phases.py --views 5                  # 640x480, coco preset, one pinned core
+    python benchmarks/view_phases.py --views 5 --threads 0      # every core, unpinned
 
 Meshes: a procedural car of the embedded default and a ~100k-triangle mesh
 (two interpenetrating bumpy spheres, 102,400 triangles with the default
 --subdivisions 6).
 
-Ours: one Blender process renders all views of an instance; per view one
-shaded Cycles render (RGB) and two peel renders (first layers + hit count,
-then the last hit), then compositing and writing in Python.
+- now: the preset as ``generate`` renders it: one Blender process for all views; per
+  view one shaded Cycles render of the object's box (RGB) and one peel render (the last
+  hit found by sending each ray back from a sphere around the scene,
+  ``blender_scripts/peel.py``), then compositing and writing in Python.
+- before: the same jobs with the settings before the speed work (``common.BEFORE``:
+  the whole image rendered and denoised, 16 samples, OpenImageDenoise high quality,
+  two peel renders per view, the second reading the hit count back through an image);
+  with ``--before-rev REV`` (e.g. the commit before the speed work) rendered by that
+  revision's worker (``git archive`` into a temporary folder; git state is not touched).
+- baseline: as before, but a new Blender process per view (import, scene, mesh
+  import, BVH each time) and one peel render per layer until a layer is empty
+  (``render.peel_mode: "per_layer"``, ``blender_scripts/baseline_peel.py``).
+- Embree: trimesh + embreex (``pip install -e '.[bench]'``), every hit of the same
+  307,200 pixel rays (``intersects_id(multiple_hits=True)``), one thread, in this process.
 
-Baseline: a new Blender process per view (import, scene, mesh import, BVH
-each time) and one peel render per layer until a layer is empty (the job's
-``render.peel_mode: "per_layer"``; the worker then loads the benchmark-only
-``blender_scripts/baseline_peel.py``).
-
-Both paths must produce the same maps (checked). Printed: median seconds per
-view per phase over the views, and the ratio baseline / ours.
+"now" and "before" alternate ``--repeats`` times; the baseline runs once. With
+``--threads 1`` (default) this process and its workers are pinned to one core, so
+Cycles and Embree each use one thread of the same core. The maps are compared: before
+and baseline must be equal (max difference 0); now against before is printed (float
+rounding of the returning ray, rays that find no way back: ``peel_misses``).
+Printed: median seconds per view per phase, ratios before / now and peel / Embree.
 """
 
 from __future__ import annotations
@@ -32,14 +44,15 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
 
-from shapenetcoco import composite, meshprep, options, plan  # noqa: E402
+from shapenetcoco import composite, meshprep  # noqa: E402
+from shapenetcoco.io.exr import read_channels  # noqa: E402
 from shapenetcoco.render import WorkerProcess  # noqa: E402
-from shapenetcoco.settings import RenderSettings  # noqa: E402
-from shapenetcoco.sources.backgrounds import open_source  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
+
+PATHS = ("now", "before", "baseline")
 
 
 def big_mesh(path: Path, subdivisions: int) -> Path:
@@ -54,19 +67,16 @@ def big_mesh(path: Path, subdivisions: int) -> Path:
     return path
 
 
-def render(item: MeshItem, mesh, config: RenderSettings, work: Path, worker: WorkerProcess, peel_mode: str,
-           per_view_process: bool, background) -> list[dict]:
-    """Per-view timings {rgb, peel, composite_write, process} of one instance."""
-    raw = work / f"raw_{peel_mode}"
-    job, meta, bgs = plan.build_job(item, mesh, config, str(raw), background)
-    job["render"]["peel_mode"] = peel_mode
-    per_view = []
-    out = work / f"out_{peel_mode}"
+def render(job, meta, bgs, work: Path, worker: WorkerProcess, path_name: str, per_view_process: bool) -> list[dict]:
+    """Per-view timings {rgb, peel, composite_write, overhead} of one instance."""
+    raw = Path(job["raw_dir"])
+    out = work / f"out_{path_name}"
     out.mkdir(parents=True, exist_ok=True)
+    per_view = []
     batches = [[v] for v in job["views"]] if per_view_process else [job["views"]]
     for views in batches:
         sub = dict(job, views=views)
-        path = work / f"job_{peel_mode}.json"
+        path = work / f"job_{path_name}.json"
         path.write_text(json.dumps(sub))
         t0 = time.perf_counter()
         if per_view_process:
@@ -78,25 +88,83 @@ def render(item: MeshItem, mesh, config: RenderSettings, work: Path, worker: Wor
             t1 = time.perf_counter()
             composite.write_view(raw, out, job, view, meta[view["index"]], bgs[view["index"]])
             write = time.perf_counter() - t1
-            per_view.append({"rgb": timings["rgb"] / n, "peel": (timings["peel"] + timings["peel_last"]) / n,
+            peel = (timings["peel"] + timings["peel_last"]) / n
+            per_view.append({"rgb": timings["rgb"] / n, "peel": peel, "composite_write": write,
                              "overhead": (wall - timings["rgb"] - timings["peel"] - timings["peel_last"]) / n,
-                             "composite_write": write})
+                             "misses": timings.get("peel_misses", 0) / n})
     for v in per_view:
         v["total"] = v["rgb"] + v["peel"] + v["overhead"] + v["composite_write"]
     return per_view
 
 
-def same_maps(work: Path, views: int) -> float:
-    """Largest NOCS difference between the two paths' Layers.exr (both layers)."""
-    from shapenetcoco.io.exr import read_channels
+def embree_all_hits(mesh_path: str, job: dict) -> list[float]:
+    """Seconds per view of an Embree all-hits cast of every pixel-centre ray (BVH built once)."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    worst = 0.0
+    sys.path.insert(0, str(common.ROOT / "tests"))
+    from raycast import pixel_rays
+
+    mesh = trimesh.load(mesh_path, force="mesh", process=False, skip_materials=True)
+    caster = RayMeshIntersector(mesh)
+    caster.intersects_first(np.zeros((1, 3)), np.ones((1, 3)))  # builds the BVH
+    width, height = job["render"]["width"], job["render"]["height"]
+    seconds = []
+    for view in job["views"]:
+        origins, directions = pixel_rays(np.array(view["K"]), np.array(view["world_to_camera"]), width, height)
+        t0 = time.perf_counter()
+        caster.intersects_id(origins, directions, multiple_hits=True, return_locations=True)
+        seconds.append(time.perf_counter() - t0)
+    return seconds
+
+
+def map_difference(work: Path, a: str, b: str, views: int) -> tuple[float, int, int]:
+    """Largest difference of the first/last NOCS, last depth and hit count between two
+    paths' Layers.exr, the object pixels differing by more than 1e-3, and the object pixels."""
+    worst, off, total = 0.0, 0, 0
     for i in range(views):
-        a = read_channels(work / "out_two_pass" / f"frame_{i:08d}_Layers.exr")
-        b = read_channels(work / "out_per_layer" / f"frame_{i:08d}_Layers.exr")
-        for name in ("nocs_00.R", "nocs_01.G", "depth_01.Z", "hits.Y"):
-            worst = max(worst, float(np.abs(a[name] - b[name]).max()))
-    return worst
+        x = read_channels(work / f"out_{a}" / f"frame_{i:08d}_Layers.exr")
+        y = read_channels(work / f"out_{b}" / f"frame_{i:08d}_Layers.exr")
+        mask = (x["mask_00.Y"] > 0.5) | (y["mask_00.Y"] > 0.5)
+        diff = np.zeros(mask.shape)
+        for name in ("nocs_00.R", "nocs_00.G", "nocs_00.B", "nocs_01.R", "nocs_01.G", "nocs_01.B", "hits.Y"):
+            diff = np.maximum(diff, np.abs(x[name] - y[name]))
+        diff = np.maximum(diff, np.abs(x["depth_01.Z"] - y["depth_01.Z"]) / max(float(y["depth_01.Z"].max()), 1e-9))
+        worst = max(worst, float(diff.max()))
+        off += int((diff[mask] > 1e-3).sum())
+        total += int(mask.sum())
+    return worst, off, total
+
+
+class RevisionWorker(WorkerProcess):
+    """A worker running ``blender_scripts/worker.py`` of another checkout (restarts included)."""
+
+    def __init__(self, script: Path, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.script = script
+
+    def start(self) -> None:
+        from shapenetcoco import render as render_module
+
+        saved, render_module.WORKER_SCRIPT = render_module.WORKER_SCRIPT, self.script
+        try:
+            super().start()
+        finally:
+            render_module.WORKER_SCRIPT = saved
+
+
+def checkout(rev: str, folder: Path) -> Path:
+    """``blender_scripts/worker.py`` of git revision ``rev``, extracted below ``folder``."""
+    import subprocess
+    import tarfile
+
+    target = folder / f"checkout_{rev}"
+    if not target.exists():
+        archive = folder / f"{rev}.tar"
+        subprocess.run(["git", "archive", "-o", str(archive), rev, "blender_scripts", "shapenetcoco"],
+                       cwd=common.ROOT, check=True)
+        with tarfile.open(archive) as tar:
+            tar.extractall(target)
+    return target / "blender_scripts" / "worker.py"
 
 
 def main() -> None:
@@ -104,42 +172,58 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--variant", default="coco")
     ap.add_argument("--subdivisions", type=int, default=6, help="sphere subdivisions (6: 102,400 triangles)")
-    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="Cycles threads (1: pinned to one core; 0: all, unpinned)")
+    ap.add_argument("--repeats", type=int, default=3, help="alternations of now and before")
+    ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--before-rev", help="render 'before' with this git revision's worker")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
 
-    config = scaled_preset(args.width, args.height, args.views)
-    background = open_source("panoramas")
+    core = common.pin_to_one_core() if args.threads == 1 else None
+    config = common.preset(args.variant, args.views, args.width, args.height)
+    background = common.background_of(config)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         car = MeshItem("cars", "02958343", "bench-car", procedural=("cars", 0, 0))
-        big = big_mesh(tmp / "big.obj", args.subdivisions)
-        cases = [("procedural car", car, meshprep.prepare(car, tmp, tmp / "car_src")),
-                 ("100k-triangle mesh", MeshItem("cars", "02958343", "bench-big", path=big),
-                  meshprep.prepare(MeshItem("cars", "02958343", "bench-big", path=big), tmp, None))]
+        big_item = MeshItem("cars", "02958343", "bench-big", path=big_mesh(tmp / "big.obj", args.subdivisions))
+        cases = [("procedural car", car, meshprep.prepare(car, tmp / "car", tmp / "car_src")),
+                 ("100k-triangle mesh", big_item, meshprep.prepare(big_item, tmp / "big", None))]
         for name, item, mesh in cases:
             work = tmp / item.model_id
             work.mkdir()
-            ours_worker = WorkerProcess(work / "ours.log", threads=args.threads)
-            ours_worker.run(write_warmup(work, mesh), 600)  # import bpy once, as a long run does
-            ours = render(item, mesh, config, work, ours_worker, "two_pass", False, background)
-            ours_worker.close()
-            base_worker = WorkerProcess(work / "base.log", threads=args.threads)
-            base = render(item, mesh, config, work, base_worker, "per_layer", True, background)
-            base_worker.close()
-            diff = same_maps(work, args.views)
-            results[name] = {"faces": mesh.faces, "ours": summarise(ours), "baseline": summarise(base),
-                             "max_map_difference": diff}
-    print_table(results, args)
+            jobs = {"now": common.build(item, mesh, config, work / "raw_now", background),
+                    "before": common.build(item, mesh, config, work / "raw_before", background, common.BEFORE),
+                    "baseline": common.build(item, mesh, config, work / "raw_baseline", background,
+                                             dict(common.BEFORE, peel_mode="per_layer"))}
+            worker = WorkerProcess(work / "worker.log", threads=args.threads)
+            worker.run(write_warmup(work, mesh), 600)  # import bpy once, as a long run does
+            before_worker = worker
+            if args.before_rev:
+                before_worker = RevisionWorker(checkout(args.before_rev, tmp), work / "before.log", threads=args.threads)
+                before_worker.run(write_warmup(work, mesh), 600)
+            runs: dict[str, list[dict]] = {p: [] for p in PATHS}
+            for rep in range(args.repeats):
+                for path_name, w in (("now", worker), ("before", before_worker)):
+                    runs[path_name] += render(*jobs[path_name], work, w, path_name, False)
+            worker.close()
+            before_worker.close()
+            if not args.no_baseline:
+                base_worker = (RevisionWorker(checkout(args.before_rev, tmp), work / "base.log", threads=args.threads)
+                               if args.before_rev else WorkerProcess(work / "base.log", threads=args.threads))
+                runs["baseline"] = render(*jobs["baseline"], work, base_worker, "baseline", True)
+                base_worker.close()
+            embree = embree_all_hits(str(mesh.obj_path), jobs["now"][0])
+            results[name] = {"faces": mesh.faces, **{p: summarise(r) for p, r in runs.items() if r},
+                             "embree_all_hits": statistics.median(embree),
+                             "now_vs_before": map_difference(work, "now", "before", args.views)}
+            if not args.no_baseline:
+                results[name]["baseline_vs_before"] = map_difference(work, "baseline", "before", args.views)
+    print_table(results, args, core)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
-
-
-def scaled_preset(width: int, height: int, views: int) -> RenderSettings:
-    """The coco preset at ``width`` x ``height`` (intrinsics scaled as ``generate`` does), seed 0."""
-    return options.render_settings("coco", views=views, width=width, height=height, seed=0)
 
 
 def write_warmup(work: Path, mesh) -> Path:
@@ -161,16 +245,30 @@ def summarise(per_view: list[dict]) -> dict:
     return {k: statistics.median(v[k] for v in per_view) for k in per_view[0]}
 
 
-def print_table(results: dict, args) -> None:
-    print(f"seconds per view (median over {args.views} views), {args.width}x{args.height}, coco preset")
+def print_table(results: dict, args, core) -> None:
+    where = f"one Cycles thread pinned to core {core}" if core is not None else f"threads {args.threads or 'all'}"
+    print(f"seconds per view (median over {args.views} views x {args.repeats} repeats; baseline 1 run), "
+          f"{args.width}x{args.height}, {args.variant} preset, {where}")
     phases = ["rgb", "peel", "composite_write", "overhead", "total"]
     print(f"{'mesh':22s} {'path':9s} " + " ".join(f"{p:>15s}" for p in phases))
     for name, r in results.items():
-        for path in ("ours", "baseline"):
-            print(f"{name:22s} {path:9s} " + " ".join(f"{r[path][p]:15.3f}" for p in phases))
-        ratio = {p: r["baseline"][p] / max(r["ours"][p], 1e-9) for p in ("peel", "total")}
-        print(f"{'':22s} {'ratio':9s} peel {ratio['peel']:.1f}x, whole view {ratio['total']:.2f}x "
-              f"(faces {r['faces']}, max map difference {r['max_map_difference']:.2e})")
+        for path in PATHS:
+            if path in r:
+                print(f"{name:22s} {path:9s} " + " ".join(f"{r[path][p]:15.3f}" for p in phases))
+        print(f"{name:22s} {'Embree':9s} {'':15s} {r['embree_all_hits']:15.3f}  (all hits of every pixel ray)")
+        now, before = r["now"], r["before"]
+        worst, off, total = r["now_vs_before"]
+        line = (f"{'':22s} ratios: whole view before/now {before['total'] / now['total']:.2f}x, "
+                f"RGB {before['rgb'] / now['rgb']:.2f}x, peel {before['peel'] / now['peel']:.2f}x; "
+                f"peel / Embree: now {now['peel'] / r['embree_all_hits']:.2f}, "
+                f"before {before['peel'] / r['embree_all_hits']:.2f}")
+        if "baseline" in r:
+            line += f"; baseline/now whole view {r['baseline']['total'] / now['total']:.2f}x"
+        print(line)
+        print(f"{'':22s} maps: now vs before max difference {worst:.1e}, {off} of {total} object pixels "
+              f"> 1e-3 (rays with no way back per view: {now['misses']:.1f}); "
+              + (f"baseline vs before max {r['baseline_vs_before'][0]:.1e} " if "baseline_vs_before" in r else "")
+              + f"(faces {r['faces']})")
 
 
 if __name__ == "__main__":

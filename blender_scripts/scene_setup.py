@@ -14,6 +14,7 @@ from mathutils import Matrix
 
 MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
 ENVIRONMENT_MAP_RESOLUTION = 512  # importance map of a panorama that lights the object
+DENOISE_PASSES = {"albedo_normal": "RGB_ALBEDO_NORMAL", "albedo": "RGB_ALBEDO", "none": "RGB"}  # OIDN guides
 
 
 def reset_scene() -> None:
@@ -106,12 +107,20 @@ def set_shading_quality(scene, settings: dict) -> None:
     cycles.caustics_refractive = False
     cycles.pixel_filter_type = "BLACKMAN_HARRIS"
     cycles.filter_width = 1.5
+    cycles.use_light_tree = bool(settings.get("light_tree", True))
+    cycles.sampling_pattern = settings.get("sampling_pattern", "tabulated_sobol").upper()
+    threshold = float(settings.get("adaptive_threshold", 0.0))
+    cycles.use_adaptive_sampling = threshold > 0
+    if threshold > 0:
+        cycles.adaptive_threshold = threshold
+        cycles.adaptive_min_samples = int(settings.get("adaptive_min_samples", 0))
     denoise = settings.get("denoise", "fast")
     cycles.use_denoising = denoise != "none"
     if cycles.use_denoising:
         cycles.denoiser = "OPENIMAGEDENOISE"
         cycles.denoising_prefilter = "FAST" if denoise == "fast" else "ACCURATE"
-        cycles.denoising_input_passes = "RGB_ALBEDO_NORMAL"
+        cycles.denoising_quality = settings.get("denoise_quality", "high").upper()
+        cycles.denoising_input_passes = DENOISE_PASSES[settings.get("denoise_passes", "albedo_normal")]
         cycles.denoising_use_gpu = False
 
 
@@ -119,6 +128,8 @@ def set_peel_quality(scene) -> None:
     """One sample through each pixel centre, no light bounces, every transparent hit."""
     cycles = scene.cycles
     cycles.samples = 1
+    cycles.use_adaptive_sampling = False
+    cycles.sampling_pattern = "TABULATED_SOBOL"  # the sample's 0.01-pixel jitter, whatever the RGB used
     cycles.use_denoising = False
     cycles.max_bounces = 0
     cycles.diffuse_bounces = 0
@@ -206,13 +217,17 @@ def default_material(white: bool = False):
     return mat
 
 
-def setup_world(scene, world_spec: dict) -> dict:
+def setup_world(scene, world_spec: dict, panoramas=(), map_resolution: int = ENVIRONMENT_MAP_RESOLUTION) -> dict:
     """The world: a constant background colour, and a switchable environment branch.
 
     Returns the handle that :func:`set_environment` takes. The environment branch looks
     the panorama up in direction ``rotation @ d`` for a world direction ``d``: three dot
     products with the matrix rows (not a Mapping node, whose Euler order would be one more
-    convention to get right).
+    convention to get right). It holds one Environment Texture per path of ``panoramas``
+    (every panorama of the job), chained through Mix nodes whose factors pick one: a view
+    then changes only values, while assigning another image to a texture node makes Cycles
+    rebuild its BVH (and reload the image). Cycles folds the factors away: the shader
+    looks up the chosen panorama alone, the same as one texture node.
     """
     world = bpy.data.worlds.new("world")
     world.use_nodes = True
@@ -231,46 +246,78 @@ def setup_world(scene, world_spec: dict) -> dict:
         links.new(coords.outputs["Generated"], dot.inputs[0])  # the world direction of the ray
         links.new(dot.outputs["Value"], combine.inputs[axis])
         rows.append(dot)
-    texture = nodes.new("ShaderNodeTexEnvironment")
-    texture.interpolation = "Linear"
-    links.new(combine.outputs["Vector"], texture.inputs["Vector"])
+    chain, factors, output = [], {}, None
+    for path in sorted(set(panoramas)):
+        texture = nodes.new("ShaderNodeTexEnvironment")
+        texture.interpolation = "Linear"
+        texture.image = load_radiance(path)
+        links.new(combine.outputs["Vector"], texture.inputs["Vector"])
+        chain.append(path)
+        if output is None:
+            output = texture.outputs["Color"]
+            continue
+        mix = nodes.new("ShaderNodeMix")  # factor 0: what came before, 1: this panorama
+        mix.data_type = "RGBA"
+        a, b = (next(i for i in mix.inputs if i.type == "RGBA" and i.name == n) for n in "AB")
+        links.new(output, a)
+        links.new(texture.outputs["Color"], b)
+        output = next(o for o in mix.outputs if o.type == "RGBA")
+        factors[path] = mix.inputs["Factor"]
     scene.world = world
-    return {"world": world, "background": background, "texture": texture, "rows": rows,
-            "colour": (*colour, 1.0), "strength": strength, "images": {}, "linked": None}
+    return {"world": world, "background": background, "rows": rows, "chain": chain, "factors": factors,
+            "output": output, "colour": (*colour, 1.0), "strength": strength, "linked": None,
+            "map_resolution": int(map_resolution)}
+
+
+def load_radiance(path: str):
+    image = bpy.data.images.load(path, check_existing=True)
+    try:
+        image.colorspace_settings.name = "Linear Rec.709"  # EXR default; radiance, not colour data
+    except TypeError:
+        pass
+    return image
+
+
+def change(owner, name: str, value) -> None:
+    """Set ``owner.name`` only when it differs from ``value``."""
+    if getattr(owner, name) != value:
+        setattr(owner, name, value)
 
 
 def set_environment(handle: dict, environment: dict | None) -> None:
-    """Light with an equirectangular panorama (``{"path", "rotation", "strength"}``), or
-    with the constant world colour when ``environment`` is None."""
+    """Light with an equirectangular panorama (``{"path", "rotation", "strength"}``, one of
+    the ``panoramas`` the world was set up with), or with the constant world colour when
+    ``environment`` is None."""
     world = handle["world"]
     links = world.node_tree.links
-    background, texture = handle["background"], handle["texture"]
-    if handle["linked"] is not None:
-        links.remove(handle["linked"])
-        handle["linked"] = None
+    background = handle["background"]
     if environment is None:
+        if handle["linked"] is not None:
+            links.remove(handle["linked"])
+            handle["linked"] = None
         background.inputs["Color"].default_value = handle["colour"]
         background.inputs["Strength"].default_value = handle["strength"]
         world.cycles.sampling_method = "AUTOMATIC"
         return
-    # the automatic importance map of a 1024x512 panorama costs ~2.6 s per view on 2 cores
-    # (it is rebuilt whenever the rotation changes); 512 costs ~0.02 s and still resolves the sun
-    world.cycles.sampling_method = "MANUAL"
-    world.cycles.sample_map_resolution = ENVIRONMENT_MAP_RESOLUTION
     path = environment["path"]
-    image = handle["images"].get(path)
-    if image is None:
-        image = bpy.data.images.load(path, check_existing=True)
-        try:
-            image.colorspace_settings.name = "Linear Rec.709"  # EXR default; radiance, not colour data
-        except TypeError:
-            pass
-        handle["images"][path] = image
-    texture.image = image
+    if path not in handle["chain"]:
+        raise RuntimeError(f"environment {path} is not among the panoramas the world was set up with")
+    # the automatic importance map of a 1024x512 panorama costs ~2.6 s per view on 2 cores
+    # (Cycles builds it again before every render, even when only the camera moved); 512 costs
+    # ~0.02 s and still resolves the sun. Values are set only when they change: setting one,
+    # even to its value, updates the world shader.
+    change(world.cycles, "sampling_method", "MANUAL")
+    change(world.cycles, "sample_map_resolution", handle["map_resolution"])
+    chosen = handle["chain"].index(path)
+    for i, name in enumerate(handle["chain"]):
+        if name in handle["factors"]:
+            change(handle["factors"][name], "default_value", 1.0 if i == chosen else 0.0)
     for dot, row in zip(handle["rows"], environment["rotation"]):
-        dot.inputs[1].default_value = [float(x) for x in row]
-    background.inputs["Strength"].default_value = float(environment["strength"])
-    handle["linked"] = links.new(texture.outputs["Color"], background.inputs["Color"])
+        if [float(x) for x in dot.inputs[1].default_value] != [float(x) for x in row]:
+            dot.inputs[1].default_value = [float(x) for x in row]
+    change(background.inputs["Strength"], "default_value", float(environment["strength"]))
+    if handle["linked"] is None:
+        handle["linked"] = links.new(handle["output"], background.inputs["Color"])
 
 
 def make_camera(scene, settings: dict):
@@ -315,3 +362,53 @@ def place_lights(scene, lights: list, existing: list) -> list:
     for obj in existing[len(lights):]:
         obj.hide_render = True
     return existing
+
+
+def mesh_vertices(objects) -> np.ndarray:
+    """(N, 3) float64 world coordinates of every vertex (``matrix_world`` is the identity)."""
+    parts = []
+    for obj in objects:
+        flat = np.empty(3 * len(obj.data.vertices), np.float64)
+        obj.data.vertices.foreach_get("co", flat)
+        parts.append(flat.reshape(-1, 3))
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+def object_box(vertices: np.ndarray, view: dict, width: int, height: int, margin: int) -> tuple:
+    """Pixel box ``(x0, y0, x1, y1)`` (OpenCV columns [x0, x1), rows [y0, y1)) holding every
+    pixel whose samples can see the mesh: the bounding box of the projected vertices (the
+    projection of every triangle lies in their convex hull) grown by ``margin`` pixels.
+    The whole image when a vertex lies at or behind the camera plane."""
+    w2c = np.asarray(view["world_to_camera"], dtype=np.float64)
+    K = np.asarray(view["K"], dtype=np.float64)
+    p = vertices @ w2c[:3, :3].T + w2c[:3, 3]
+    full = (0, 0, width, height)
+    if len(p) == 0 or (p[:, 2] <= 1e-9 * max(1.0, float(np.abs(p).max()))).any():
+        return full
+    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]
+    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    x0 = max(int(np.floor(u.min())) - margin, 0)
+    x1 = min(int(np.ceil(u.max())) + margin + 1, width)
+    y0 = max(int(np.floor(v.min())) - margin, 0)
+    y1 = min(int(np.ceil(v.max())) + margin + 1, height)
+    if x0 >= x1 or y0 >= y1:  # entirely outside the image: one pixel, nothing in it
+        return (0, 0, 1, 1)
+    return (x0, y0, x1, y1)
+
+
+def set_border(scene, box: tuple, width: int, height: int) -> None:
+    """Render only ``box`` (OpenCV pixel box, rows from the top), cropped to it; the whole
+    image turns the border off. Blender truncates ``border * size`` to whole pixels (rows
+    counted from the bottom), so the border aims at pixel centres."""
+    render = scene.render
+    if tuple(box) == (0, 0, width, height):
+        render.use_border = False
+        render.use_crop_to_border = False
+        return
+    x0, y0, x1, y1 = box
+    render.use_border = True
+    render.use_crop_to_border = True
+    render.border_min_x = (x0 + 0.5) / width
+    render.border_max_x = min((x1 + 0.5) / width, 1.0)
+    render.border_min_y = (height - y1 + 0.5) / height
+    render.border_max_y = min((height - y0 + 0.5) / height, 1.0)

@@ -13,23 +13,41 @@ everything random is decided by the driver (``shapenetcoco/plan.py``), so a job
 file fully determines its outputs.
 
 Outputs, all in the job's ``raw_dir`` (uncompressed EXR, read back by
-``shapenetcoco/render.py`` and turned into the dataset files):
+``shapenetcoco/composite.py`` and turned into the dataset files; always full size):
 
 - ``rgb_<4-digit view>.exr``: shaded Cycles render, RGBA float, premultiplied linear
   (film transparent), one per view.
-- ``peel_<4-digit view>.exr``: multilayer EXR of the depth-peeling AOVs: ``hits``,
-  ``nocs_k`` / ``depth_k`` for the first ``layers`` hits, ``nocs_last``,
-  ``depth_last``, ``albedo_last`` (the last hit along each pixel's ray,
-  whatever the number of hits).
+- ``peel_<4-digit view>.exr``: the depth-peeling AOVs: ``hits``, ``nocs_k`` /
+  ``depth_k`` for the first ``layers`` hits, ``nocs_last``, ``depth_last``,
+  ``albedo_last`` (the last hit along each pixel's ray, whatever the number of hits).
 
-Depth peeling (docs/design.md, "Depth peeling in Cycles"): all materials become a Transparent
-BSDF carrying shader AOVs; with zero light bounces and many transparent
-bounces a pixel's single path visits every surface along the ray, and AOVs
-sum over the visited surfaces, so each layer's AOV is gated on
-Light Path "Transparent Depth" == k.  The last layer needs the hit count per
-pixel, which the first peel render yields (a constant-1 AOV); the second peel
-render reads that count back through an image texture in window coordinates
-and gates on Transparent Depth == count - 1.
+With ``render.crop`` (the presets) both renders cover only the box that the mesh's
+projected vertices span (grown by ``crop_margin`` pixels for the shaded render, whose
+pixel filter and denoiser look beyond a pixel, and by one pixel for the peel, which
+traces one ray through each pixel centre): Blender renders that border, cropped, and the
+worker pastes it into a full-size image, zero outside, before writing the raw EXR.
+Cycles draws the same samples for a pixel whatever the border, so the pixels are those
+of the whole image (the denoised RGB differs only by the denoiser's missing context
+beyond the margin).
+
+Depth peeling (docs/design.md, "Depth peeling in Cycles"; ``peel.py``): all materials
+become transparent surfaces carrying shader AOVs; with zero light bounces and many
+transparent bounces a pixel's single path visits every surface along the ray, and AOVs
+sum over the visited surfaces, so each layer's AOV is gated on Light Path "Transparent
+Depth" == k, and a constant-1 AOV sums to the hit count. The last hit (``peel_mode``):
+
+- ``portal`` (default): one render per view. A sphere around the scene sends each ray
+  that met the mesh back along itself (Ray Portal BSDF); on the way back the first
+  surface is the last hit, where a holdout ends the path. Rays whose returning copy,
+  a float rounding off the outgoing ray, misses a grazing silhouette take the deepest
+  first layer (``peel_misses`` in the timings).
+- ``two_pass``: the first render's hit count is read back through an image texture in
+  window coordinates by a second render, gated on Transparent Depth == count - 1.
+
+Only the camera and the border change between the peel renders of a job, so Cycles
+builds the peel BVH once. The shaded renders change the lighting per view; a panorama
+is chosen by values in the world shader (``scene_setup.setup_world``), not by assigning
+an image, which would rebuild the BVH.
 """
 
 from __future__ import annotations
@@ -60,8 +78,9 @@ import bpy  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from shapenetcoco.io.exr import read_channels, write_grey_rgb  # noqa: E402
+from shapenetcoco.io.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
 from shapenetcoco.jobschema import JobError, check_job  # noqa: E402,F401
+from peel import build_peel_material, build_portal_material, make_catcher  # noqa: E402
 from scene_setup import (  # noqa: E402
     reset_scene,
     setup_render,
@@ -75,119 +94,19 @@ from scene_setup import (  # noqa: E402
     make_camera,
     place_camera,
     place_lights,
+    mesh_vertices,
+    object_box,
+    set_border,
+    ENVIRONMENT_MAP_RESOLUTION,
 )
 
 COUNT_IMAGE_NAME = "__peel_count"
 
 
-# --------------------------------------------------------------------------- peel materials
-
-
-def albedo_socket_source(material):
-    """The node output feeding the Principled BSDF's Base Color, or a constant colour."""
-    if material is None or not material.use_nodes or material.node_tree is None:
-        colour = tuple(material.diffuse_color) if material is not None else (0.7, 0.7, 0.7, 1.0)
-        return None, colour
-    for node in material.node_tree.nodes:
-        if node.type == "BSDF_PRINCIPLED":
-            socket = node.inputs["Base Color"]
-            if socket.is_linked:
-                return socket.links[0].from_socket, None
-            return None, tuple(socket.default_value)
-    return None, (0.7, 0.7, 0.7, 1.0)
-
-
-def build_peel_material(material, nocs: dict, layers: int, count_image):
-    """Copy of ``material`` whose surface is fully transparent and writes the peel AOVs.
-
-    The albedo chain (the Base Color input and what feeds it, typically an
-    Image Texture on a UV map) is kept by copying the material, so
-    ``albedo_last`` is the unlit surface colour.
-    """
-    peel = material.copy() if material is not None else bpy.data.materials.new("peel")
-    peel.name = f"__peel_{material.name if material else 'none'}"
-    peel.use_nodes = True
-    tree = peel.node_tree
-    nodes, links = tree.nodes, tree.links
-    albedo_socket, albedo_const = albedo_socket_source(peel)
-
-    output = next((n for n in nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output), None)
-    if output is None:
-        output = nodes.new("ShaderNodeOutputMaterial")
-    for link in list(output.inputs["Surface"].links) + list(output.inputs["Displacement"].links):
-        links.remove(link)
-    transparent = nodes.new("ShaderNodeBsdfTransparent")
-    transparent.inputs["Color"].default_value = (1, 1, 1, 1)
-    links.new(transparent.outputs["BSDF"], output.inputs["Surface"])
-
-    def math_node(op, a, b=None, vector=False):
-        node = nodes.new("ShaderNodeVectorMath" if vector else "ShaderNodeMath")
-        node.operation = op
-        for i, value in enumerate((a, b)):
-            if value is None:
-                continue
-            if hasattr(value, "is_linked") or hasattr(value, "links"):
-                links.new(value, node.inputs[i])
-            else:
-                node.inputs[i].default_value = value
-        return node.outputs[0]
-
-    def aov(name, socket, kind):
-        node = nodes.new("ShaderNodeOutputAOV")
-        node.aov_name = name
-        links.new(socket, node.inputs["Color" if kind == "COLOR" else "Value"])
-
-    texcoord = nodes.new("ShaderNodeTexCoord")
-    lightpath = nodes.new("ShaderNodeLightPath")
-    camdata = nodes.new("ShaderNodeCameraData")
-    depth_in_layer = lightpath.outputs["Transparent Depth"]
-    centre = nocs["centre"]
-    inv_diag = 1.0 / float(nocs["diagonal"])
-    shifted = math_node("SUBTRACT", texcoord.outputs["Object"], tuple(centre), vector=True)
-    scaled = math_node("SCALE", shifted, None, vector=True)
-    scaled.node.inputs["Scale"].default_value = inv_diag
-    nocs_vec = math_node("ADD", scaled, (0.5, 0.5, 0.5), vector=True)
-    view_z = camdata.outputs["View Z Depth"]
-
-    def gated(gate, vec_socket=None, value_socket=None):
-        if vec_socket is not None:
-            node = nodes.new("ShaderNodeVectorMath")
-            node.operation = "SCALE"
-            links.new(vec_socket, node.inputs[0])
-            links.new(gate, node.inputs["Scale"])
-            return node.outputs[0]
-        return math_node("MULTIPLY", value_socket, gate)
-
-    one = nodes.new("ShaderNodeValue")
-    one.outputs[0].default_value = 1.0
-    aov("hits", one.outputs[0], "VALUE")
-    for k in range(layers):
-        gate = math_node("COMPARE", depth_in_layer, float(k))
-        gate.node.inputs[2].default_value = 0.5
-        aov(f"nocs_{k}", gated(gate, vec_socket=nocs_vec), "COLOR")
-        aov(f"depth_{k}", gated(gate, value_socket=view_z), "VALUE")
-
-    count_tex = nodes.new("ShaderNodeTexImage")
-    count_tex.image = count_image
-    count_tex.interpolation = "Closest"
-    count_tex.extension = "EXTEND"
-    links.new(texcoord.outputs["Window"], count_tex.inputs["Vector"])
-    last_index = math_node("SUBTRACT", count_tex.outputs["Color"], 1.0)
-    gate_last = math_node("COMPARE", depth_in_layer, last_index)
-    gate_last.node.inputs[2].default_value = 0.5
-    aov("nocs_last", gated(gate_last, vec_socket=nocs_vec), "COLOR")
-    aov("depth_last", gated(gate_last, value_socket=view_z), "VALUE")
-    if albedo_socket is not None:
-        albedo = albedo_socket
-    else:
-        rgb = nodes.new("ShaderNodeRGB")
-        rgb.outputs[0].default_value = albedo_const
-        albedo = rgb.outputs[0]
-    aov("albedo_last", gated(gate_last, vec_socket=albedo), "COLOR")
-    return peel
-
-
 # --------------------------------------------------------------------------- job
+
+PEEL_MARGIN = 1  # pixels around the projected mesh in the peel renders (pixel-centre rays only)
+RGB_MARGIN = 8   # default pixels around it in the shaded render: pixel filter and denoiser context
 
 
 def render_to(scene, path: str, multilayer: bool) -> float:
@@ -207,19 +126,113 @@ def render_to(scene, path: str, multilayer: bool) -> float:
     return seconds
 
 
+def rgb_channel(name: str) -> bool:
+    return name in ("R", "G", "B", "A")
+
+
+def peel_channel(name: str) -> bool:
+    """The AOVs ``composite.read_view`` reads: not Combined, not the alpha of colour AOVs."""
+    return not name.startswith("Combined.") and not name.endswith(".A")
+
+
+def render_box(scene, path: str, multilayer: bool, box: tuple, width: int, height: int, keep,
+               fix=None) -> tuple[float, float]:
+    """Render only the pixels of ``box`` and write a full-size, exactly aligned EXR at ``path``
+    (zero outside the box) holding the channels ``keep`` accepts; ``fix(channels)`` may
+    amend them first. Returns (render seconds, seconds to read back, paste and write)."""
+    scratch = path[:-len(".exr")] + "_crop.exr"
+    set_border(scene, box, width, height)
+    seconds = render_to(scene, scratch, multilayer)
+    start = time.perf_counter()
+    x0, y0, x1, y1 = box
+    channels = {}
+    for name, array in read_channels(scratch).items():
+        if not keep(name):
+            continue
+        if array.shape != (y1 - y0, x1 - x0):
+            raise RuntimeError(f"border render of {path} is {array.shape[1]}x{array.shape[0]} pixels, "
+                               f"expected the box {x1 - x0}x{y1 - y0}")
+        full = np.zeros((height, width), np.float32)
+        full[y0:y1, x0:x1] = array
+        channels[name] = full
+    if fix is not None:
+        fix(channels)
+    write_channels(path, channels, compression="none")
+    os.remove(scratch)
+    return seconds, time.perf_counter() - start
+
+
+def fill_misses(channels: dict, layers: int) -> int:
+    """Pixels with hits whose ray, sent back, found no surface (a grazing silhouette, the
+    returning ray a float rounding away from the outgoing one): take the last hit from the
+    deepest first layer known (exact where hits <= layers). Returns their number."""
+    hits = np.rint(channels["hits.X"]).astype(np.int64)
+    miss = (hits >= 1) & ~(channels["depth_last.X"] > 0)
+    if miss.any():
+        deepest = np.minimum(hits - 1, layers - 1)
+        for k in range(layers):
+            sel = miss & (deepest == k)
+            channels["depth_last.X"][sel] = channels[f"depth_{k}.X"][sel]
+            for c in "RGB":
+                channels[f"nocs_last.{c}"][sel] = channels[f"nocs_{k}.{c}"][sel]
+                channels[f"albedo_last.{c}"][sel] = channels[f"albedo_{k}.{c}"][sel]
+    for k in range(layers):  # needed only here
+        for c in "RGB":
+            channels.pop(f"albedo_{k}.{c}")
+    return int(miss.sum())
+
+
+def camera_centre(view: dict) -> np.ndarray:
+    w2c = np.asarray(view["world_to_camera"], dtype=np.float64)
+    return -w2c[:3, :3].T @ w2c[:3, 3]
+
+
+def add_aovs(scene, layers: int, albedo_layers: bool) -> None:
+    view_layer = scene.view_layers[0]
+    names = [("hits", "VALUE"), ("nocs_last", "COLOR"), ("depth_last", "VALUE"), ("albedo_last", "COLOR")]
+    for k in range(layers):
+        names += [(f"nocs_{k}", "COLOR"), (f"depth_{k}", "VALUE")]
+        if albedo_layers:
+            names.append((f"albedo_{k}", "COLOR"))
+    for name, kind in names:
+        aov = view_layer.aovs.add()
+        aov.name, aov.type = name, kind
+    view_layer.use_pass_combined = False
+    view_layer.use_pass_z = False
+
+
+def swap_materials(objects, make) -> None:
+    cache: dict = {}
+    for obj in objects:
+        for slot in obj.material_slots:
+            original = slot.material
+            key = original.name if original else None
+            if key not in cache:
+                cache[key] = make(original)
+            slot.material = cache[key]
+
+
 def run_job(job: dict) -> dict:
-    timings = {"setup": 0.0, "rgb": 0.0, "peel": 0.0, "peel_last": 0.0}
-    per_view: dict[str, list[float]] = {"rgb": [], "peel": [], "peel_last": []}  # seconds, in view order
+    timings = {"setup": 0.0, "rgb": 0.0, "peel": 0.0, "peel_last": 0.0, "peel_misses": 0}
+    # seconds, in view order; with the portal peel "peel" is its one render and "peel_last"
+    # the writing of the maps (read back, paste into the full image, write)
+    per_view: dict[str, list[float]] = {"rgb": [], "peel": [], "peel_last": []}
+    per_view_cpu: dict[str, list[float]] = {"rgb": [], "peel": []}  # CPU seconds of this process, all threads
     t0 = time.perf_counter()
     cpu0 = os.times()
     reset_scene()
     scene = bpy.context.scene
     settings = job["render"]
     width, height = settings["width"], settings["height"]
+    full = (0, 0, width, height)
+    crop = bool(settings.get("crop", False))
     setup_render(scene, settings)
     device = setup_device(scene, settings.get("device", "cpu"))
-    world = setup_world(scene, job.get("world", {}))
+    panoramas = [v["environment"]["path"] for v in job["views"] if v.get("environment")]
+    world = setup_world(scene, job.get("world", {}), panoramas,
+                        int(settings.get("environment_map", ENVIRONMENT_MAP_RESOLUTION)))
     objects = import_mesh(job["mesh"]["path"])
+    vertices = mesh_vertices(objects) if crop else None
     cam = make_camera(scene, settings)
     raw = job["raw_dir"]
     os.makedirs(raw, exist_ok=True)
@@ -229,72 +242,36 @@ def run_job(job: dict) -> dict:
     if settings.get("rgb", True):
         set_rgb_engine(scene, settings)
         set_shading_quality(scene, settings)
+        margin = int(settings.get("crop_margin", RGB_MARGIN))
         lights: list = []
-        for view in views:
+        rgb_seconds: dict[int, float] = {}
+        rgb_cpu: dict[int, float] = {}
+        # views that share a panorama in a row: Cycles keeps the panorama it last used loaded
+        for view in sorted(views, key=lambda v: (v.get("environment") or {}).get("path", "")):
+            cpu = time.process_time()
             place_camera(cam, view, width, height)
             lights = place_lights(scene, view.get("lights", []), lights)
             set_environment(world, view.get("environment"))
-            per_view["rgb"].append(render_to(scene, os.path.join(raw, f"rgb_{view['index']:04d}.exr"), False))
-            timings["rgb"] += per_view["rgb"][-1]
+            path = os.path.join(raw, f"rgb_{view['index']:04d}.exr")
+            if crop:
+                box = object_box(vertices, view, width, height, margin)
+                seconds = sum(render_box(scene, path, False, box, width, height, rgb_channel))
+            else:
+                seconds = render_to(scene, path, False)
+            rgb_seconds[view["index"]] = seconds
+            rgb_cpu[view["index"]] = time.process_time() - cpu
+            timings["rgb"] += seconds
+        per_view["rgb"] = [rgb_seconds[view["index"]] for view in views]
+        per_view_cpu["rgb"] = [rgb_cpu[view["index"]] for view in views]
         for obj in lights:
             obj.hide_render = True
         set_environment(world, None)  # the peel renders see no light
         scene.render.engine = "CYCLES"
-
-    t1 = time.perf_counter()
-    layers = int(settings.get("layers", 1))
-    count_path = os.path.join(raw, "count.exr")
-    write_grey_rgb(count_path, np.ones((height, width), np.float32))
-    count_image = bpy.data.images.load(count_path)
-    count_image.name = COUNT_IMAGE_NAME
-    count_image.colorspace_settings.name = "Non-Color"
-    view_layer = scene.view_layers[0]
-    for name, kind in [("hits", "VALUE"), ("nocs_last", "COLOR"), ("depth_last", "VALUE"),
-                       ("albedo_last", "COLOR")] + [
-            (f"{p}_{k}", t) for k in range(layers) for p, t in (("nocs", "COLOR"), ("depth", "VALUE"))]:
-        aov = view_layer.aovs.add()
-        aov.name, aov.type = name, kind
-    view_layer.use_pass_combined = False
-    view_layer.use_pass_z = False
-    peel_cache: dict = {}
-    for obj in objects:
-        for slot in obj.material_slots:
-            original = slot.material
-            key = original.name if original else None
-            if key not in peel_cache:
-                peel_cache[key] = build_peel_material(original, job["nocs"], layers, count_image)
-            slot.material = peel_cache[key]
-    set_peel_quality(scene)
-    timings["setup"] += time.perf_counter() - t1
-
-    if settings.get("peel_mode", "two_pass") == "per_layer":
-        from baseline_peel import peel_per_layer  # benchmark-only baseline, never loaded in production
-
-        timings["peel"] += peel_per_layer(scene, cam, views, raw, width, height, count_image,
-                                          place_camera=place_camera, render_to=render_to)
-        views = []
-    for view in views:
-        place_camera(cam, view, width, height)
-        first = os.path.join(raw, f"peel0_{view['index']:04d}.exr")
-        per_view["peel"].append(render_to(scene, first, True))
-        timings["peel"] += per_view["peel"][-1]
-        t2 = time.perf_counter()
-        # a new file name per view: a reload of the same path does not reach Cycles'
-        # persistent data, a changed filepath does
-        view_count = os.path.join(raw, f"count_{view['index']:04d}.exr")
-        write_grey_rgb(view_count, read_channels(first)["hits.X"])
-        count_image.filepath = view_count
-        count_image.reload()
-        last = time.perf_counter() - t2 + render_to(scene, os.path.join(raw, f"peel_{view['index']:04d}.exr"), True)
-        per_view["peel_last"].append(last)
-        timings["peel_last"] += last
-        os.remove(first)
-    bpy.data.images.remove(count_image)
-    for name in os.listdir(raw):
-        if name.startswith("count"):
-            os.remove(os.path.join(raw, name))
+    if settings.get("peel", True):
+        peel_views(job, scene, world, objects, vertices, cam, timings, per_view, per_view_cpu)
     timings["total"] = time.perf_counter() - t0
     timings["per_view"] = per_view  # the first view's renders also build the BVH; later ones reuse it
+    timings["per_view_cpu"] = per_view_cpu
     timings["device"] = device
     timings["rss_mb"] = rss_mb()
     cpu1 = os.times()
@@ -302,6 +279,97 @@ def run_job(job: dict) -> dict:
     timings["cpus"] = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     timings["pid"] = os.getpid()
     return timings
+
+
+def peel_views(job, scene, world, objects, vertices, cam, timings: dict, per_view: dict,
+               per_view_cpu: dict) -> None:
+    """The peel renders of every view: materials swapped for the peel's, the lights off."""
+    settings = job["render"]
+    width, height = settings["width"], settings["height"]
+    full = (0, 0, width, height)
+    crop = vertices is not None
+    raw = job["raw_dir"]
+    views = job["views"]
+    t1 = time.perf_counter()
+    layers = int(settings.get("layers", 1))
+    mode = settings.get("peel_mode", "portal")
+    if mode == "portal":
+        add_aovs(scene, layers, albedo_layers=True)
+        swap_materials(objects, lambda m: build_portal_material(m, job["nocs"], layers))
+        centre = np.asarray(job["nocs"]["centre"], dtype=np.float64)
+        far = max(float(np.linalg.norm(camera_centre(v) - centre)) for v in job["views"])
+        # the sphere's exit point lies beyond every surface: radius - far > far + diagonal / 2,
+        # with room for the polygons' inscribed radius (above 0.96 radius for 24 x 12 segments)
+        radius = 3.0 * far + float(job["nocs"]["diagonal"])
+        make_catcher(scene, centre, radius)
+        cam.data.clip_end = max(cam.data.clip_end, 2.0 * (radius + far))  # camera rays reach the sphere
+        world["background"].inputs["Strength"].default_value = 0.0
+    else:
+        add_aovs(scene, layers, albedo_layers=False)
+        count_path = os.path.join(raw, "count.exr")
+        write_grey_rgb(count_path, np.ones((height, width), np.float32))
+        count_image = bpy.data.images.load(count_path)
+        count_image.name = COUNT_IMAGE_NAME
+        count_image.colorspace_settings.name = "Non-Color"
+        swap_materials(objects, lambda m: build_peel_material(m, job["nocs"], layers, count_image))
+    set_peel_quality(scene)
+    timings["setup"] += time.perf_counter() - t1
+
+    if views and mode == "per_layer":
+        from baseline_peel import peel_per_layer  # benchmark-only baseline, never loaded in production
+
+        set_border(scene, full, width, height)
+        timings["peel"] += peel_per_layer(scene, cam, views, raw, width, height, count_image,
+                                          place_camera=place_camera, render_to=render_to)
+        views = []
+    for view in views:
+        cpu = time.process_time()
+        place_camera(cam, view, width, height)
+        box = object_box(vertices, view, width, height, PEEL_MARGIN) if crop else full
+        out = os.path.join(raw, f"peel_{view['index']:04d}.exr")
+        if mode == "portal":
+            misses = []
+            first, last = render_box(scene, out, True, box, width, height, peel_channel,
+                                     fix=lambda channels: misses.append(fill_misses(channels, layers)))
+            timings["peel_misses"] += sum(misses)
+        else:
+            first, last = two_pass_view(scene, view, raw, out, box, width, height, count_image)
+        per_view["peel"].append(first)
+        per_view["peel_last"].append(last)
+        per_view_cpu["peel"].append(time.process_time() - cpu)
+        timings["peel"] += first
+        timings["peel_last"] += last
+    if mode != "portal":
+        bpy.data.images.remove(count_image)
+    for name in os.listdir(raw):
+        if name.startswith("count"):
+            os.remove(os.path.join(raw, name))
+
+
+def two_pass_view(scene, view, raw, out, box, width, height, count_image) -> tuple[float, float]:
+    """The two-render peel of one view: hit count and first layers, then the last hit with the
+    count read back through ``count_image``. Returns the seconds of each render (the second
+    with the count's round trip)."""
+    first = os.path.join(raw, f"peel0_{view['index']:04d}.exr")
+    set_border(scene, box, width, height)
+    seconds = render_to(scene, first, True)
+    start = time.perf_counter()
+    x0, y0, x1, y1 = box
+    count = np.zeros((height, width), np.float32)
+    count[y0:y1, x0:x1] = read_channels(first)["hits.X"]
+    # a new file name per view: a reload of the same path does not reach Cycles'
+    # persistent data, a changed filepath does
+    view_count = os.path.join(raw, f"count_{view['index']:04d}.exr")
+    write_grey_rgb(view_count, count)
+    count_image.filepath = view_count
+    count_image.reload()
+    round_trip = time.perf_counter() - start
+    if box == (0, 0, width, height):
+        last = render_to(scene, out, True)
+    else:
+        last = sum(render_box(scene, out, True, box, width, height, peel_channel))
+    os.remove(first)
+    return seconds, round_trip + last
 
 
 def rss_mb() -> float:

@@ -14,7 +14,7 @@ import click
 
 from . import __version__, catalog, contract, options, splits
 from .options import ArgError
-from .settings import LIGHTING
+from .settings import LIGHTING, QUALITY, QUALITY_HELP
 
 EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
@@ -78,6 +78,8 @@ def main() -> None:
 @click.option("--cy", type=float, help="Principal point y in pixels.")
 @click.option("--samples", type=int, help="Cycles samples of the RGB render.")
 @click.option("--denoise", type=click.Choice(["fast", "accurate", "none"]), help="OpenImageDenoise prefilter.")
+@click.option("--quality", type=click.Choice(list(QUALITY)), default="default", show_default=True,
+              help=QUALITY_HELP)
 @click.option("--distance", metavar="LO,HI|D",
               help="Camera distance in bounding-box diagonals: LO,HI (uniform) or one value (fixed) "
                    "[default: the preset's]. Below about 1.4 (computed from the intrinsics) the object may "
@@ -123,7 +125,7 @@ def main() -> None:
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categories_file, up, front, categories,
              limit, variant, views, width, height,
-             focal, cx, cy, samples, denoise, distance, elevation, azimuth, layers, backgrounds, lighting,
+             focal, cx, cy, samples, denoise, quality, distance, elevation, azimuth, layers, backgrounds, lighting,
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
@@ -135,7 +137,8 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
         workers = options.parse_workers(workers_text)
         options.check_out(out)
         settings = options.render_settings(variant, views, width, height, focal, cx, cy, samples, denoise,
-                                           distance, elevation, azimuth, layers, seed, half, engine, lighting)
+                                           distance, elevation, azimuth, layers, seed, half, engine, lighting,
+                                           quality)
         background_kind = backgrounds if backgrounds is not None else settings.background["kind"]
         options.check_lighting(lighting, background_kind)
         run = options.run_options(out, timeout, memory_limit, threads, no_pin, device, gpus, executor,

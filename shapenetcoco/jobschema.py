@@ -33,6 +33,22 @@ default given.
     transmission at 4).
     ``denoise`` (``"fast"`` | ``"accurate"`` | ``"none"``, optional, default
     ``"fast"``): OpenImageDenoise prefilter of the shaded render, or none.
+    ``denoise_quality`` (``"high"`` | ``"balanced"`` | ``"fast"``, optional, default
+    ``"high"``): OpenImageDenoise's quality mode.
+    ``denoise_passes`` (``"albedo_normal"`` | ``"albedo"`` | ``"none"``, optional,
+    default ``"albedo_normal"``): the guide passes the denoiser reads besides the colour.
+    ``adaptive_threshold`` (number in [0, 1], optional, default 0): Cycles adaptive
+    sampling's noise threshold (0: off, every pixel gets ``samples``);
+    ``adaptive_min_samples`` (int, 0..65536, optional, default 0: Cycles' automatic).
+    ``light_tree`` (bool, optional, default true): Cycles' light tree.
+    ``sampling_pattern`` (``"tabulated_sobol"`` | ``"blue_noise"`` | ``"automatic"``,
+    optional, default ``"tabulated_sobol"``): Cycles' sampling pattern.
+    ``environment_map`` (int, 16..8192, optional, default 512): width of the importance
+    map of a panorama that lights the object (``views[].environment``).
+    ``crop`` (bool, optional, default false): render (and denoise) only the pixels of
+    the box the mesh's projected vertices span, grown by ``crop_margin`` (int pixels,
+    0..4096, optional, default 8) for the shaded render and by 1 for the peel renders;
+    the raw EXRs stay full size, zero outside the box.
     ``engine`` (``"cycles"`` | ``"eevee"``, optional, default ``"cycles"``):
     engine of the shaded RGB; the peel maps always come from Cycles.
     ``device`` (``"cpu"`` | ``"cuda"`` | ``"optix"`` | ``"auto"``, optional,
@@ -40,11 +56,15 @@ default given.
     the CPU; a named GPU kind that is absent fails the job.
     ``rgb`` (bool, optional, default true): render the shaded RGB
     (``rgb_<view>.exr``); false writes only the peel maps.
-    ``peel_mode`` (``"two_pass"`` | ``"per_layer"``, optional, default
-    ``"two_pass"``): ``two_pass`` is the production peel (two renders per
-    view); ``per_layer`` is the naive one-render-per-layer baseline of
-    ``benchmarks/view_phases.py`` (``blender_scripts/baseline_peel.py``),
-    same maps, much slower.
+    ``peel`` (bool, optional, default true): render the peel maps
+    (``peel_<view>.exr``); false writes only the shaded RGB (benchmarks).
+    ``peel_mode`` (``"portal"`` | ``"two_pass"`` | ``"per_layer"``, optional, default
+    ``"portal"``): ``portal`` is the production peel (one render per view, the last
+    hit found by sending each ray back from a sphere around the scene,
+    ``blender_scripts/peel.py``); ``two_pass`` the earlier one (a second render reads
+    the hit count back through an image); ``per_layer`` the naive
+    one-render-per-layer baseline of ``benchmarks/view_phases.py``
+    (``blender_scripts/baseline_peel.py``), same maps, much slower.
     ``clip_start`` (number > 0, mesh units): camera near clip.
     ``clip_end`` (number > clip_start, mesh units): camera far clip.
 ``world`` (object, optional, default ``{}``): the constant world background.
@@ -93,7 +113,10 @@ JOB_VERSION = 1
 DEVICES = ("cpu", "cuda", "optix", "auto")
 ENGINES = ("cycles", "eevee")
 DENOISERS = ("fast", "accurate", "none")
-PEEL_MODES = ("two_pass", "per_layer")
+PEEL_MODES = ("portal", "two_pass", "per_layer")
+DENOISE_QUALITIES = ("high", "balanced", "fast")
+DENOISE_PASSES = ("albedo_normal", "albedo", "none")
+SAMPLING_PATTERNS = ("tabulated_sobol", "blue_noise", "automatic")
 
 
 class JobError(ValueError):
@@ -172,10 +195,17 @@ def check_job(job) -> None:
         raise JobError(f"render.engine: {render.get('engine')!r} is not cycles or eevee")
     if render.get("denoise", "fast") not in DENOISERS:
         raise JobError(f"render.denoise: {render.get('denoise')!r} is not fast, accurate or none")
-    if not isinstance(render.get("rgb", True), bool):
-        raise JobError(f"render.rgb: expected true or false, got {render.get('rgb')!r}")
-    if render.get("peel_mode", "two_pass") not in PEEL_MODES:
-        raise JobError(f"render.peel_mode: {render.get('peel_mode')!r} is not two_pass or per_layer")
+    for key in ("rgb", "peel", "crop", "light_tree"):
+        if not isinstance(render.get(key, True), bool):
+            raise JobError(f"render.{key}: expected true or false, got {render.get(key)!r}")
+    for key, choices in (("peel_mode", PEEL_MODES), ("denoise_quality", DENOISE_QUALITIES),
+                         ("denoise_passes", DENOISE_PASSES), ("sampling_pattern", SAMPLING_PATTERNS)):
+        if render.get(key, choices[0]) not in choices:
+            raise JobError(f"render.{key}: {render.get(key)!r} is not {', '.join(choices[:-1])} or {choices[-1]}")
+    _number("render.crop_margin", render.get("crop_margin", 8), 0, 4096, integer=True)
+    _number("render.environment_map", render.get("environment_map", 512), 16, 8192, integer=True)
+    _number("render.adaptive_threshold", render.get("adaptive_threshold", 0), 0, 1)
+    _number("render.adaptive_min_samples", render.get("adaptive_min_samples", 0), 0, 65536, integer=True)
     near = _number("render.clip_start", _get(render, "clip_start", "render."), 1e-12)
     _number("render.clip_end", _get(render, "clip_end", "render."), near * (1 + 1e-9))
     world = job.get("world", {})

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from . import catalog, contract
-from .settings import LIGHTING, RenderSettings, RunSettings
+from .settings import LIGHTING, QUALITY, RenderSettings, RunSettings
 
 
 class ArgError(Exception):
@@ -221,8 +221,9 @@ def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, s
 def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,
                     samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
                     seed: int = 0, half: bool = False, engine: str = "cycles",
-                    lighting: str = "auto") -> RenderSettings:
+                    lighting: str = "auto", quality: str = "default") -> RenderSettings:
     """The variant's preset with every option given on the command line applied and checked.
+    ``quality`` puts a ``QUALITY`` level over the preset; ``samples`` and ``denoise`` go over both.
 
     A new image size scales the preset's intrinsics unless ``focal``/``cx``/``cy`` are given.
     Source, background and split are filled in later (``sources/select.py``); whether
@@ -237,6 +238,9 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
     except ValueError as exc:
         raise ArgError("--variant", str(exc)) from None
     config = dict(preset)
+    if quality not in QUALITY:
+        raise ArgError("--quality", f"expected one of {', '.join(QUALITY)}, got {quality!r}")
+    config.update(QUALITY[quality], quality=quality)
     base_w, base_h = preset["width"], preset["height"]
     if width is not None or height is not None:
         width, height = image_size(preset, width, height)

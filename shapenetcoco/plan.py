@@ -100,6 +100,10 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
         "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
         "render": {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
                    "denoise": settings.denoise, "max_bounces": int(settings.max_bounces),
+                   "denoise_quality": settings.denoise_quality, "denoise_passes": settings.denoise_passes,
+                   "adaptive_threshold": float(settings.adaptive_threshold), "crop": bool(settings.crop),
+                   "sampling_pattern": settings.sampling_pattern, "light_tree": bool(settings.light_tree),
+                   "environment_map": int(settings.environment_map),
                    "layers": int(settings.layers), "seed": render_seed, "rgb": True,
                    "engine": settings.engine, "device": device,
                    # every surface point lies within half a diagonal of the box centre

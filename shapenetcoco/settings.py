@@ -21,6 +21,16 @@ from .cameras import Intrinsics
 
 Range = tuple[float, float]
 LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs panorama backgrounds
+# --quality: render-quality keys put over the variant's preset ("default": the preset as it is);
+# PSNR on the object's pixels against a 1024-sample render: benchmarks/README.md, "RGB quality"
+QUALITY: dict[str, dict[str, Any]] = {
+    "draft": {"samples": 8},
+    "default": {},
+    "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024},
+}
+QUALITY_HELP = ("Render quality of the RGB, a level over the preset's settings; PSNR on the object's pixels "
+                "against a 1024-sample render (coco, 640x480): draft XX dB, default XX dB, high XX dB "
+                "(benchmarks/README.md). --samples and --denoise go over it.")
 
 
 @dataclass(frozen=True)
@@ -47,6 +57,14 @@ class RenderSettings:
     world: dict                  # {"color": [r, g, b], "strength": s} of the world shader
     light_variation: float       # sigma of the lights' random direction and log-energy
     lights: tuple[dict, ...]     # camera-relative area lights: direction, energy, size, distance
+    denoise_quality: str = "high"       # OpenImageDenoise quality: high | balanced | fast
+    denoise_passes: str = "albedo_normal"  # denoiser guides: albedo_normal | albedo | none
+    adaptive_threshold: float = 0.0     # Cycles adaptive sampling noise threshold (0: off)
+    crop: bool = False                  # render only the object's projected box (+ margin), full-size output
+    sampling_pattern: str = "tabulated_sobol"  # Cycles sampling pattern: tabulated_sobol | blue_noise
+    light_tree: bool = True             # Cycles light tree (one panorama alone gains nothing from it)
+    environment_map: int = 512          # importance map width of a panorama that lights the object
+    quality: str = "default"            # --quality level applied over the preset (QUALITY)
     background: dict = field(default_factory=lambda: {"kind": "white"})  # the source, described
     seed: int = 0                # seed of every random choice
     half: bool = False           # half floats in Layers.exr
