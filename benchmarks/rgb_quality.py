@@ -11,9 +11,11 @@ another Cycles seed. Over the object's pixels (mask 00: the reference's peel hit
 the script reports the PSNR and the mean absolute error of the 8-bit sRGB image the
 dataset stores (Color_00: the render composited over the view's background), pooled
 over every view, against the seconds per view of the RGB render as the worker times it
-(median over views and repeats). Timed renders run in one worker with one Cycles thread,
-pinned to one core (a per-core rate, steady on a shared machine), the settings
-interleaved in every repeat; the reference renders first, on every core.
+(median over views and repeats), as CPU seconds of the worker process and as wall
+seconds. Timed renders run in one worker with one Cycles thread, pinned to one core (a
+per-core rate; CPU seconds stay steady on a shared machine), every setting rendering one
+instance before the next instance, in a shuffled order; the reference renders first, on
+every core.
 
 ``before`` is the presets' RGB before the speed work (``common.BEFORE``); ``default``,
 ``draft`` and ``high`` are the ``--quality`` levels of ``generate``
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import random
 import statistics
 import sys
 import tempfile
@@ -187,40 +190,47 @@ def main() -> None:
     worker = WorkerProcess(work / "timed.log", threads=1)
     seconds: dict[str, list[float]] = {n: [] for n in names}
     scores: dict[str, tuple] = {}
+    cpu: dict[str, list[float]] = {n: [] for n in names}
+    order = random.Random(0)
     for rep in range(args.repeats):
-        for name in names:
-            for n, (job, meta, backgrounds) in enumerate(jobs):
+        for n, (job, meta, backgrounds) in enumerate(jobs):
+            # every setting renders this instance in turn (in a shuffled order), so that a
+            # change of the machine's load falls on all of them alike
+            for name in order.sample(names, len(names)):
                 run = json.loads(json.dumps(job))
                 run["render"].update(SETTINGS[name], peel=False)
-                folder = work / f"test_{n}_{digest(SETTINGS[name])}"
-                run["raw_dir"] = str(folder)
+                run["raw_dir"] = str(work / f"test_{n}_{digest(SETTINGS[name])}")
                 path = work / f"test_{n}.json"
                 path.write_text(json.dumps(run))
                 timings = worker.run(path, 24 * 3600)
                 seconds[name] += timings["per_view"]["rgb"]
+                cpu[name] += timings["per_view_cpu"]["rgb"]
+        for name in names:
             if rep == 0:
                 test = [img for n, (job, meta, bgs) in enumerate(jobs)
                         for img in images(job, meta, bgs, work / f"test_{n}_{digest(SETTINGS[name])}")]
                 scores[name] = quality(test, [img for r in reference for img in r])
-            print(f"[{rep + 1}/{args.repeats}] {name:32s} {statistics.median(seconds[name]):.3f} s/view  "
-                  f"PSNR {scores[name][0]:.2f} dB  MAE {scores[name][1]:.3f}", flush=True)
+            print(f"[{rep + 1}/{args.repeats}] {name:40s} {statistics.median(cpu[name]):.3f} CPU s/view "
+                  f"({statistics.median(seconds[name]):.3f} wall)  PSNR {scores[name][0]:.2f} dB  "
+                  f"MAE {scores[name][1]:.3f}", flush=True)
     worker.close()
 
-    before = statistics.median(seconds["before"]) if "before" in seconds else None
+    before = statistics.median(cpu["before"]) if "before" in cpu else None
     views = len(jobs) * args.views
     print(f"\n{args.variant}, {len(jobs)} instances x {args.views} views, {args.width}x{args.height}; "
           f"reference {args.reference_samples} samples, no denoising; object pixels {scores[names[0]][2]}; "
-          f"RGB seconds per view: median of {views} views x {args.repeats} repeats, one Cycles thread "
-          f"pinned to core {core}")
-    print("| setting | RGB s/view | vs before | PSNR (dB) | MAE (8-bit) |")
-    print("|---|---|---|---|---|")
+          f"RGB CPU seconds per view (one Cycles thread pinned to core {core}; wall beside): median of "
+          f"{views} views x {args.repeats} repeats")
+    print("| setting | RGB CPU s/view | wall s/view | vs before (CPU) | PSNR (dB) | MAE (8-bit) |")
+    print("|---|---|---|---|---|---|")
     rows = {}
     for name in names:
-        s = statistics.median(seconds[name])
-        ratio = f"{before / s:.2f}x" if before else ""
+        c, s = statistics.median(cpu[name]), statistics.median(seconds[name])
+        ratio = f"{before / c:.2f}x" if before else ""
         psnr, mae, _ = scores[name]
-        rows[name] = {"settings": SETTINGS[name], "seconds_per_view": s, "psnr_db": psnr, "mae": mae}
-        print(f"| {name} | {s:.3f} | {ratio} | {psnr:.2f} | {mae:.3f} |")
+        rows[name] = {"settings": SETTINGS[name], "cpu_seconds_per_view": c, "seconds_per_view": s,
+                      "psnr_db": psnr, "mae": mae}
+        print(f"| {name} | {c:.3f} | {s:.3f} | {ratio} | {psnr:.2f} | {mae:.3f} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     if tmp is not None:

@@ -28,9 +28,11 @@ QUALITY: dict[str, dict[str, Any]] = {
     "default": {},
     "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024},
 }
-QUALITY_HELP = ("Render quality of the RGB, a level over the preset's settings; PSNR on the object's pixels "
-                "against a 1024-sample render (coco, 640x480): draft XX dB, default XX dB, high XX dB "
-                "(benchmarks/README.md). --samples and --denoise go over it.")
+QUALITY_HELP = ("RGB render quality, a level over the preset: draft 8 samples, default the preset's 16, high 32 "
+                "with the accurate denoiser prefilter and a finer panorama importance map. PSNR of the object's "
+                "pixels against 1024 samples (coco, 640x480): draft 33.3 dB, default 35.0 dB, high 37.4 dB; "
+                "per-view RGB time 0.6x, 1x, 2.6x of default (benchmarks/README.md). --samples and --denoise "
+                "go over it.")
 
 
 @dataclass(frozen=True)
