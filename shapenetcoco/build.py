@@ -88,6 +88,19 @@ def partial_dir(out: Path, key: str) -> Path:
     return Path(out) / contract.PARTIAL_DIR / contract.partial_name(key)
 
 
+def portable_panorama(path: str) -> str:
+    """A lighting panorama's path as stored: a bundled one by package name
+    (``bpy:datafiles/studiolights/world/<name>``), any other as it is."""
+    from .sources.backgrounds import BackgroundError
+    from .sources.backgrounds.panoramas import BUNDLED_NAME, find_bundled_panorama_dir
+
+    try:
+        bundled = find_bundled_panorama_dir().resolve()
+    except BackgroundError:
+        return path
+    return f"{BUNDLED_NAME}/{Path(path).name}" if Path(path).parent.resolve() == bundled else path
+
+
 def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
     """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
     input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
@@ -158,6 +171,8 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     mf.sync_dir(inst)
     stored_job = dict(job, raw_dir=None)
     stored_job["mesh"] = dict(job["mesh"], path=portable_mesh_path(Path(job["mesh"]["path"]), partial, item))
+    stored_job["views"] = [dict(v, environment=dict(v["environment"], path=portable_panorama(v["environment"]["path"])))
+                           if "environment" in v else v for v in job["views"]]
     (partial / "job.stored.json").write_text(json.dumps(stored_job, indent=1, sort_keys=True))
     records[str(contract.job_rel(item.key))] = mf.sync_and_hash(partial / "job.stored.json")
     record = {"split": split, "category": item.category, "synset": item.synset,
