@@ -124,9 +124,12 @@ def _numbers(chunks: list[bytes], dtype, per_row: tuple[int, ...]) -> np.ndarray
     k = len(chunks[0].split())
     if k not in per_row or any(len(c.split()) != k for c in chunks):
         return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        values = np.fromstring(b" ".join(chunks), dtype=dtype, sep=" ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            values = np.fromstring(b" ".join(chunks), dtype=dtype, sep=" ")
+    except ValueError:  # numpy 2 raises where numpy 1 warned: not plain numbers
+        return None
     return values.reshape(len(chunks), k) if values.size == k * len(chunks) else None
 
 

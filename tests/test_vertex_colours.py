@@ -45,7 +45,7 @@ def write_formats(folder):
     folder.mkdir()
     sphere.export(str(folder / "sphere.ply"))
     encoded = sphere.visual.vertex_colors[:, :3] / 255.0
-    lines = [f"v {x!r} {y!r} {z!r} {r!r} {g!r} {b!r}" for (x, y, z), (r, g, b) in zip(sphere.vertices, encoded)]
+    lines = ["v " + " ".join(repr(float(c)) for c in (*p, *e)) for p, e in zip(sphere.vertices, encoded)]
     lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in sphere.faces]
     (folder / "sphere.obj").write_text("\n".join(lines) + "\n")
     glb = sphere.copy()  # glTF COLOR_0 is linear: store the linear values of the same colours
