@@ -15,6 +15,9 @@ them less):
 - ``W x 1``: W one-thread workers, each pinned to its own core (``--workers auto``
   for W = cores)
 - ``W x 1 no-pin``: the same, unpinned (the baseline for pinning, same run)
+- with ``--before-rev REV``: ``before 1 x 1`` and ``before W x 1``, the same commands run
+  by git revision REV (``git archive`` into a temporary folder, git state untouched), the
+  baseline for the speed of a whole ``generate`` in the same run
 """
 
 from __future__ import annotations
@@ -34,19 +37,36 @@ FULL_VIEWS = 14_000 * 20  # ShapeNetCOCO: ~14,000 instances x 20 views
 PHASES = ("rgb", "peel", "peel_last", "write", "prepare", "finalize")
 
 
-def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool) -> dict:
+def checkout(rev: str, folder: Path) -> Path:
+    """Revision ``rev`` of the package, its Blender scripts and manifests, laid out below
+    ``folder`` as the wheel installs them, so ``python -m shapenetcoco.cli`` run there uses
+    only that revision's code."""
+    import tarfile
+
+    target = folder / f"checkout_{rev}"
+    archive = folder / f"{rev}.tar"
+    subprocess.run(["git", "archive", "-o", str(archive), rev, "shapenetcoco", "blender_scripts", "manifests"],
+                   cwd=ROOT, check=True)
+    with tarfile.open(archive) as tar:
+        tar.extractall(target)
+    for sub in ("blender_scripts", "manifests"):  # the package's subpackages in the wheel (pyproject package-dir)
+        (target / "shapenetcoco" / sub).symlink_to(target / sub, target_is_directory=True)
+    return target
+
+
+def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool, cwd: Path = ROOT) -> dict:
     cmd = [sys.executable, "-m", "shapenetcoco.cli", "generate", str(out), "--limit", str(args.instances),
            "--categories", args.categories, "--views", str(args.views), "--width", str(args.width),
            "--height", str(args.height), "--workers", str(workers), "--threads", str(threads),
            "--no-progress", "--seed", "0"] + ([] if pin else ["--no-pin"])
     start = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True)
     wall = time.perf_counter() - start
     timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
     run_log = json.loads((out / ".logs" / "runs.jsonl").read_text().splitlines()[-1])
     views = sum(t["views"] if "views" in t else args.views for t in timings)
     return {"views": views, "wall_s": wall, "views_per_s": views / wall,
-            "phases_s_per_view": {k: statistics.median(t[k] / args.views for t in timings) for k in PHASES},
+            "phases_s_per_view": {k: statistics.median(t.get(k, 0.0) / args.views for t in timings) for k in PHASES},
             "worker_cpu_s_per_view": sum(t["cpu_s"] for t in timings) / views,
             "driver_cpu_s_per_view": run_log["driver_cpu_s"] / views,
             "peak_rss_mb": max(t.get("rss_mb", 0.0) for t in timings)}
@@ -63,17 +83,23 @@ def main() -> None:
     ap.add_argument("--max-workers", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--nodes", type=int, default=10)
     ap.add_argument("--cores-per-node", type=int, default=32)
+    ap.add_argument("--before-rev", help="also run 1 x 1 and W x 1 with this git revision (e.g. the last "
+                    "commit before a speed change)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     cores = len(os.sched_getaffinity(0))
     configs = [("1 x cores", 1, cores, True), ("1 x 1", 1, 1, True)]
     for w in sorted({2, args.max_workers} - {1}):
         configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False)]
+    if args.before_rev:
+        configs += [("before 1 x 1", 1, 1, True), (f"before {args.max_workers} x 1", args.max_workers, 1, True)]
     runs: dict[str, list[dict]] = {c[0]: [] for c in configs}
     with tempfile.TemporaryDirectory() as tmp:
+        before = checkout(args.before_rev, Path(tmp)) if args.before_rev else None
         for rep in range(args.repeats):
             for label, workers, threads, pin in configs:
-                r = run(Path(tmp) / f"{label.replace(' ', '_')}_{rep}", args, workers, threads, pin)
+                cwd = before if label.startswith("before") else ROOT
+                r = run(Path(tmp) / f"{label.replace(' ', '_')}_{rep}", args, workers, threads, pin, cwd)
                 runs[label].append(r)
                 print(f"[{rep + 1}/{args.repeats}] {label:14s} {r['views_per_s']:.3f} views/s "
                       f"({r['views']} views in {r['wall_s']:.1f} s)", flush=True)
@@ -92,6 +118,11 @@ def main() -> None:
         print(f"scaling 1 -> {w} one-thread workers: {med(f'{w} x 1') / one:.2f}x; "
               f"pinned / unpinned: {med(f'{w} x 1') / med(f'{w} x 1 no-pin'):.2f}x; "
               f"against 1 x cores: {med(f'{w} x 1') / med('1 x cores'):.2f}x")
+    if args.before_rev:
+        for w in (1, args.max_workers):
+            print(f"now against {args.before_rev}, {w} x 1: {med(f'{w} x 1') / med(f'before {w} x 1'):.2f}x "
+                  f"views/s, {med(f'before {w} x 1', 'worker_cpu_s_per_view') / med(f'{w} x 1', 'worker_cpu_s_per_view'):.2f}x "
+                  "less worker CPU per view")
     print("\nseconds per view by phase (median over instances and runs), 1 x 1:")
     for k in PHASES:
         print(f"  {k:10s} {statistics.median(r['phases_s_per_view'][k] for r in runs['1 x 1']):.3f}")

@@ -33,16 +33,36 @@ Printed: median seconds per view per phase, ratios before / now and peel / Embre
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
+import os
 import sys
-import tempfile
-import time
-from pathlib import Path
 
-import numpy as np
-import trimesh
+
+def _pin_before_threads() -> None:
+    """With --threads 1 (the default) pin this process to one core before numpy, Embree or
+    OpenEXR start threads of their own: every thread of the run, the workers' included,
+    then shares that core."""
+    threads = "1"
+    for i, arg in enumerate(sys.argv):
+        if arg == "--threads" and i + 1 < len(sys.argv):
+            threads = sys.argv[i + 1]
+        elif arg.startswith("--threads="):
+            threads = arg.split("=", 1)[1]
+    if threads == "1" and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+
+
+if __name__ == "__main__":
+    _pin_before_threads()
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
@@ -84,21 +104,24 @@ def render(job, meta, bgs, work: Path, worker: WorkerProcess, path_name: str, pe
         timings = worker.run(path, 3600)
         wall = time.perf_counter() - t0
         n = len(views)
-        for view in views:
-            t1 = time.perf_counter()
+        peel_cpu = timings.get("per_view_cpu", {}).get("peel") or [float("nan")] * n
+        for k, view in enumerate(views):
+            t1, c1 = time.perf_counter(), time.process_time()
             composite.write_view(raw, out, job, view, meta[view["index"]], bgs[view["index"]])
-            write = time.perf_counter() - t1
+            write, write_cpu = time.perf_counter() - t1, time.process_time() - c1
             peel = (timings["peel"] + timings["peel_last"]) / n
             per_view.append({"rgb": timings["rgb"] / n, "peel": peel, "composite_write": write,
                              "overhead": (wall - timings["rgb"] - timings["peel"] - timings["peel_last"]) / n,
-                             "misses": timings.get("peel_misses", 0) / n})
+                             "misses": timings.get("peel_misses", 0) / n, "peel_cpu": peel_cpu[k],
+                             "cpu": timings["cpu_s"] / n + write_cpu})
     for v in per_view:
         v["total"] = v["rgb"] + v["peel"] + v["overhead"] + v["composite_write"]
     return per_view
 
 
-def embree_all_hits(mesh_path: str, job: dict) -> list[float]:
-    """Seconds per view of an Embree all-hits cast of every pixel-centre ray (BVH built once)."""
+def embree_all_hits(mesh_path: str, job: dict) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds per view of an Embree all-hits cast of every pixel-centre ray
+    (BVH built once)."""
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
     sys.path.insert(0, str(common.ROOT / "tests"))
@@ -108,13 +131,14 @@ def embree_all_hits(mesh_path: str, job: dict) -> list[float]:
     caster = RayMeshIntersector(mesh)
     caster.intersects_first(np.zeros((1, 3)), np.ones((1, 3)))  # builds the BVH
     width, height = job["render"]["width"], job["render"]["height"]
-    seconds = []
+    seconds, cpu = [], []
     for view in job["views"]:
         origins, directions = pixel_rays(np.array(view["K"]), np.array(view["world_to_camera"]), width, height)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         caster.intersects_id(origins, directions, multiple_hits=True, return_locations=True)
         seconds.append(time.perf_counter() - t0)
-    return seconds
+        cpu.append(time.process_time() - c0)
+    return seconds, cpu
 
 
 def map_difference(work: Path, a: str, b: str, views: int) -> tuple[float, int, int]:
@@ -215,9 +239,14 @@ def main() -> None:
                                if args.before_rev else WorkerProcess(work / "base.log", threads=args.threads))
                 runs["baseline"] = render(*jobs["baseline"], work, base_worker, "baseline", True)
                 base_worker.close()
-            embree = embree_all_hits(str(mesh.obj_path), jobs["now"][0])
+            embree, embree_cpu = [], []
+            for _ in range(args.repeats):
+                wall, cpu = embree_all_hits(str(mesh.obj_path), jobs["now"][0])
+                embree += wall
+                embree_cpu += cpu
             results[name] = {"faces": mesh.faces, **{p: summarise(r) for p, r in runs.items() if r},
                              "embree_all_hits": statistics.median(embree),
+                             "embree_all_hits_cpu": statistics.median(embree_cpu),
                              "now_vs_before": map_difference(work, "now", "before", args.views)}
             if not args.no_baseline:
                 results[name]["baseline_vs_before"] = map_difference(work, "baseline", "before", args.views)
@@ -249,19 +278,23 @@ def print_table(results: dict, args, core) -> None:
     where = f"one Cycles thread pinned to core {core}" if core is not None else f"threads {args.threads or 'all'}"
     print(f"seconds per view (median over {args.views} views x {args.repeats} repeats; baseline 1 run), "
           f"{args.width}x{args.height}, {args.variant} preset, {where}")
-    phases = ["rgb", "peel", "composite_write", "overhead", "total"]
+    phases = ["rgb", "peel", "composite_write", "overhead", "total", "cpu"]
+    print("wall seconds by phase; cpu: CPU seconds of the worker (whole job / views) and of compositing")
     print(f"{'mesh':22s} {'path':9s} " + " ".join(f"{p:>15s}" for p in phases))
     for name, r in results.items():
         for path in PATHS:
             if path in r:
                 print(f"{name:22s} {path:9s} " + " ".join(f"{r[path][p]:15.3f}" for p in phases))
-        print(f"{name:22s} {'Embree':9s} {'':15s} {r['embree_all_hits']:15.3f}  (all hits of every pixel ray)")
+        print(f"{name:22s} {'Embree':9s} {'':15s} {r['embree_all_hits']:15.3f}  (all hits of every pixel ray; "
+              f"CPU {r['embree_all_hits_cpu']:.3f}; the peel's CPU now {r['now']['peel_cpu']:.3f})")
         now, before = r["now"], r["before"]
         worst, off, total = r["now_vs_before"]
-        line = (f"{'':22s} ratios: whole view before/now {before['total'] / now['total']:.2f}x, "
+        line = (f"{'':22s} ratios: whole view before/now {before['total'] / now['total']:.2f}x wall, "
+                f"{before['cpu'] / now['cpu']:.2f}x CPU; "
                 f"RGB {before['rgb'] / now['rgb']:.2f}x, peel {before['peel'] / now['peel']:.2f}x; "
-                f"peel / Embree: now {now['peel'] / r['embree_all_hits']:.2f}, "
-                f"before {before['peel'] / r['embree_all_hits']:.2f}")
+                f"peel / Embree: now {now['peel'] / r['embree_all_hits']:.2f} wall, "
+                f"{now['peel_cpu'] / r['embree_all_hits_cpu']:.2f} CPU; "
+                f"before {before['peel'] / r['embree_all_hits']:.2f} wall")
         if "baseline" in r:
             line += f"; baseline/now whole view {r['baseline']['total'] / now['total']:.2f}x"
         print(line)

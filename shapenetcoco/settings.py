@@ -26,13 +26,13 @@ LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs pa
 QUALITY: dict[str, dict[str, Any]] = {
     "draft": {"samples": 8},
     "default": {},
-    "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024},
+    "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024, "sampling_pattern": "blue_noise"},
 }
-QUALITY_HELP = ("RGB render quality, a level over the preset: draft 8 samples, default the preset's 16, high 32 "
-                "with the accurate denoiser prefilter and a finer panorama importance map. PSNR of the object's "
-                "pixels against 1024 samples (coco, 640x480): draft 33.3 dB, default 35.0 dB, high 37.4 dB; "
-                "per-view RGB time 0.6x, 1x, 2.6x of default (benchmarks/README.md). --samples and --denoise "
-                "go over it.")
+QUALITY_HELP = ("RGB render quality over the preset: draft 8 samples; default the preset (16 samples); high 32 "
+                "samples, the accurate denoiser prefilter, blue-noise sampling, a finer panorama importance map. "
+                "PSNR of the object's pixels against 1024 samples, 640x480: coco draft 33.0 dB, default 34.6 dB, "
+                "high 37.4 dB; plain 33.0, 37.2, 41.4 dB. RGB time about 0.65x and 3x the default's "
+                "(benchmarks/README.md). --samples and --denoise go over it.")
 
 
 @dataclass(frozen=True)
