@@ -107,8 +107,11 @@ def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
     args = ["--limit", "2", "--categories", "cars", "--views", "2", "--width", "200", "--height", "150",
             "--samples", "2048", "--denoise", "none", "--seed", "4", "--workers", "2", "--no-progress"]
     out = tmp_path / "out"
+    # a shell's background job (`.ci/run &`) passes SIGINT down ignored, and Python then installs
+    # no KeyboardInterrupt handler: give the driver SIGINT's default, as a terminal's Ctrl-C finds it
     proc = subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(out), *args], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:  # wait until both workers render
         partial = out / ".partial"
