@@ -39,7 +39,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--per-core", type=float, default=0.565,
+    ap.add_argument("--per-core", type=float, default=0.770,
                     help="views/s of one one-thread worker (benchmarks/throughput.py, '1 x 1')")
     args = ap.parse_args()
     config = scaled_preset(args.width, args.height, args.views)
