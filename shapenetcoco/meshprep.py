@@ -163,6 +163,23 @@ def check(canon: objcanon.Canon, path: Path) -> tuple[np.ndarray, np.ndarray, fl
     return tri, centre, diagonal
 
 
+#: Written into every staged mesh folder: the record that lets a later prepare remove it.
+MESH_MARK = ".shapenetcoco-staged-mesh"
+
+
+def fresh_mesh_folder(out: Path) -> Path:
+    """An empty folder ``out`` for a staged mesh. One that a former prepare staged (it holds
+    :data:`MESH_MARK`) is removed first; anything else in the way is an error, never deleted."""
+    if out.is_symlink() or out.exists():
+        if out.is_symlink() or not out.is_dir() or not (out / MESH_MARK).is_file():
+            raise FileExistsError(f"{out} exists and was not staged by shapenetcoco; move it away "
+                                  "or pass another work folder")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    (out / MESH_MARK).write_text("a mesh staged by shapenetcoco for Blender; rewritten by each prepare\n")
+    return out
+
+
 def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh:
     """Validate and stage one instance's mesh.
 
@@ -181,12 +198,7 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         centre, diagonal = nocs_transform(model.vertices, model.faces)
         return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices), ())
     path = Path(item.path)
-    out = work / "mesh"
-    if out.is_symlink() or out.is_file():
-        out.unlink()
-    elif out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
+    out = fresh_mesh_folder(work / "mesh")
     canon, warnings = canonical(path, Path(item.asset_root or path.parent), out)
     if item.orientation is not None and tuple(item.orientation) != SHAPENET_FRAME:
         canon.vertices = to_shapenet_frame(canon.vertices, *item.orientation)

@@ -181,7 +181,8 @@ def _decode_check(path: Path, fmt: str) -> None:
                 im.load()
 
 
-def _convert_to_png(src: Path, dst: Path) -> None:
+def _convert_to_png(src: Path, dst) -> None:
+    """Re-save the image ``src`` as PNG into ``dst`` (a path or a binary file)."""
     from PIL import Image
 
     with warnings.catch_warnings():
@@ -208,6 +209,21 @@ class TextureStage:
         self.warnings: list[str] = []
         self._done: dict[object, str | None] = {}
         self._count = 0
+        self._written: set[Path] = set()  # every file this stage made: the only ones it removes
+
+    def _new_file(self, name: str):
+        """Create ``out/name`` for writing; it must not exist (nothing of anyone else's is
+        overwritten) and is recorded as this stage's."""
+        path = self.out / name
+        handle = open(path, "xb")
+        self._written.add(path)
+        return handle
+
+    def _discard(self, path: Path) -> None:
+        """Remove ``path`` if this stage made it."""
+        if path in self._written:
+            path.unlink(missing_ok=True)
+            self._written.discard(path)
 
     def warn(self, text: str) -> None:
         if text not in self.warnings:
@@ -233,7 +249,7 @@ class TextureStage:
             return self._done[key]
         incoming = self.out / f".incoming_{self._count:03d}"
         self.out.mkdir(parents=True, exist_ok=True)
-        with os.fdopen(fd, "rb") as src, open(incoming, "wb") as dst:
+        with os.fdopen(fd, "rb") as src, self._new_file(incoming.name) as dst:
             copied = 0
             while chunk := src.read(1 << 20):
                 copied += len(chunk)
@@ -241,7 +257,7 @@ class TextureStage:
                     break
                 dst.write(chunk)
         if copied > MAX_TEXTURE_BYTES:
-            incoming.unlink()
+            self._discard(incoming)
             self.drop(label, f"grew over {MAX_TEXTURE_BYTES >> 20} MiB while read", where, "replace it")
             result = None
         else:
@@ -261,7 +277,8 @@ class TextureStage:
             return None
         self.out.mkdir(parents=True, exist_ok=True)
         incoming = self.out / f".incoming_{self._count:03d}"
-        incoming.write_bytes(data)
+        with self._new_file(incoming.name) as dst:
+            dst.write(data)
         self._done[key] = result = self._admit(incoming, label, where)
         return result
 
@@ -276,28 +293,33 @@ class TextureStage:
                                "budget")
             _decode_check(incoming, fmt)
         except Rejected as exc:
-            incoming.unlink()
+            self._discard(incoming)
             self.drop(label, str(exc), where, f"downscale it to at most {MAX_TEXTURE_PIXELS // 10**6} MP")
             return None
         except Exception as exc:  # Pillow raises many types on bad files
-            incoming.unlink()
+            self._discard(incoming)
             detail = f"{type(exc).__name__}: {exc}"[:120]
             self.drop(label, f"is unreadable ({detail})", where, "re-save it as PNG or JPEG")
             return None
         name = f"tex_{self._count:03d}.{BLENDER_FORMATS.get(fmt, 'png')}"
         self._count += 1
         if fmt in BLENDER_FORMATS:
+            if (self.out / name).exists() or (self.out / name).is_symlink():
+                raise FileExistsError(f"{self.out / name} exists: the stage's folder must start empty")
             os.replace(incoming, self.out / name)
+            self._written.discard(incoming)
+            self._written.add(self.out / name)
             return name
         try:
-            _convert_to_png(incoming, self.out / name)
+            with self._new_file(name) as dst:
+                _convert_to_png(incoming, dst)
         except Exception as exc:
-            (self.out / name).unlink(missing_ok=True)
+            self._discard(self.out / name)
             self.drop(label, f"is {fmt}, which Blender does not read, and could not be converted to PNG "
                       f"({type(exc).__name__})", where, "re-save it as PNG")
             return None
         finally:
-            incoming.unlink(missing_ok=True)
+            self._discard(incoming)
         return name
 
 

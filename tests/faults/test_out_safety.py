@@ -3,7 +3,8 @@
 Each test is one way a careless or hostile use could destroy or read what is not the
 tool's: a user's folder given as OUT, OUT inside (or around) the meshes, a dataset
 whose dataset.json was deleted, a non-UTF-8 OUT, manifest keys that point out of a
-shard, and an interrupted run with several workers.
+shard, an interrupted run with several workers, and a work folder whose `mesh` the
+staging did not make.
 """
 
 from __future__ import annotations
@@ -17,9 +18,12 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import trimesh
 
 from conftest import ROOT, SMALL, instances, run_cli
+from shapenetcoco import meshprep
+from shapenetcoco.sources.items import MeshItem
 
 TINY = ["--limit", "1", "--categories", "cars", "--views", "1", *SMALL]
 
@@ -132,3 +136,35 @@ def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
     fresh = tmp_path / "fresh"
     run_cli("generate", fresh, *args, check=0)
     assert {r["model_id"]: r["files"] for r in instances(out)} == {r["model_id"]: r["files"] for r in instances(fresh)}
+
+
+def test_mesh_staging_removes_only_a_folder_it_staged(tmp_path):
+    """meshprep.prepare stages a mesh into WORK/mesh. A second prepare replaces a folder that
+    the first one staged (it holds the mark); a folder, file or link of anyone else's in that
+    place is refused with a message naming it, and left as it was."""
+    obj = tmp_path / "box.obj"
+    trimesh.creation.box(extents=(1.0, 0.6, 0.8)).export(obj)
+    item = MeshItem("chairs", "03001627", "box", path=obj)
+    work = tmp_path / "work"
+    first = meshprep.prepare(item, work, None)
+    (work / "mesh" / "leftover.txt").write_text("from the first prepare's folder")
+    second = meshprep.prepare(item, work, None)
+    assert second.obj_path.read_bytes() == first.obj_path.read_bytes()
+    assert not (work / "mesh" / "leftover.txt").exists()
+    for kind in ("folder", "file", "link"):
+        other = tmp_path / f"other_{kind}"
+        mesh = other / "mesh"
+        other.mkdir()
+        if kind == "folder":
+            mesh.mkdir()
+            (mesh / "thesis.tex").write_text("mine")
+        elif kind == "file":
+            mesh.write_text("mine")
+        else:
+            (other / "target").mkdir()
+            ((other / "target") / meshprep.MESH_MARK).write_text("a forged mark behind a link")
+            mesh.symlink_to(other / "target", target_is_directory=True)
+        before = sorted(str(p.relative_to(other)) for p in other.rglob("*"))
+        with pytest.raises(FileExistsError, match="was not staged by shapenetcoco"):
+            meshprep.prepare(item, other, None)
+        assert sorted(str(p.relative_to(other)) for p in other.rglob("*")) == before

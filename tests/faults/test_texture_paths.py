@@ -26,6 +26,7 @@ from PIL import Image
 
 from conftest import SMALL, instances, run_cli
 from shapenetcoco.colour import linear_to_srgb, srgb_to_linear
+from shapenetcoco.meshprep import MESH_MARK
 
 CUBE = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
 IMAGE_EXT = r"(png|jpg|tga|bmp|tif|webp|exr|hdr)"
@@ -101,7 +102,8 @@ def assert_blender_reads_only_ours(result, work: Path, good_bytes: set[bytes], g
     assert result.obj_path == mesh / "model.obj"
     for p in mesh.iterdir():
         assert p.is_file() and not p.is_symlink(), p
-        assert re.fullmatch(rf"model\.obj|model\.mtl|tex_\d{{3}}\.{IMAGE_EXT}", p.name), p.name
+        assert re.fullmatch(rf"model\.obj|model\.mtl|tex_\d{{3}}\.{IMAGE_EXT}|{re.escape(MESH_MARK)}",
+                            p.name), p.name
     obj_lines = (mesh / "model.obj").read_text(encoding="ascii").splitlines()
     assert [l for l in obj_lines if l.startswith("mtllib")] == ["mtllib model.mtl"]
     for line in obj_lines:
