@@ -181,7 +181,8 @@ def test_nocseval_on_our_maps(procedural_dataset):
 def test_same_keys_in_every_view_and_collate(tmp_path, procedural_dataset):
     """Background warnings that happen on some views only still leave every view's files with
     the same keys; torch's default_collate takes a batch of poses and of sidecars."""
-    torch = pytest.importorskip("torch")
+    torch = pytest.importorskip("torch", reason="torch is in the test extra on Python 3.11 only (its CPU build); "
+                                "the 3.11 run of the suite checks this")
     from torch.utils.data import default_collate
 
     photos = tmp_path / "photos"
