@@ -22,6 +22,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable
 
+from .io.jsonfile import read_json
+
 # the repository's manifests/ folder, shipped inside the package (pyproject: package-dir)
 MANIFESTS = resources.files("shapenetcoco.manifests")
 
@@ -134,14 +136,7 @@ def load_categories_file(path: str | Path) -> tuple[Category, ...]:
     synset; names, aliases and synsets are unique in the file. ValueError naming the file
     (and the entry) otherwise."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not UTF-8 text") from None
-    except OSError as exc:
-        raise ValueError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    data = read_json(path)
     entries = data.get("categories") if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
         raise ValueError(f"{path}: expected {{\"categories\": [{{\"name\": ..., \"synset\": ...}}, ...]}} "

@@ -33,6 +33,33 @@ def run_cli(*args, check=None, timeout=600, env=None):
     return proc
 
 
+def cli_error(*args) -> str:
+    """The one stderr line of a refused command (in process: no Blender, no subprocess)."""
+    from click.testing import CliRunner
+
+    from shapenetcoco import cli
+
+    result = CliRunner().invoke(cli.main, [str(a) for a in args])
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    return lines[0]
+
+
+def render_job(job: dict, folder: Path, timeout: float = 300) -> dict:
+    """Write ``job`` to ``folder/job.json``, render it in a Blender worker of its own and
+    close the worker; returns the worker's timings."""
+    from shapenetcoco.render import WorkerProcess
+
+    path = folder / "job.json"
+    path.write_text(json.dumps(job))
+    worker = WorkerProcess(folder / "worker.log")
+    try:
+        return worker.run(path, timeout)
+    finally:
+        worker.close()
+
+
 def furniture_dir() -> Path:
     given = os.environ.get("SHAPENETCOCO_SH3D")
     if given:
@@ -133,7 +160,7 @@ def instances(out: Path) -> list[dict]:
 
 BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "real_meshes", "offset_dataset", "plain", "coco",
                     "tiny", "outputs"}
-BLENDER_CALLS = ('"generate"', "WorkerProcess(", "'generate'", "merge_shards(")
+BLENDER_CALLS = ('"generate"', "WorkerProcess(", "'generate'", "merge_shards(", "render_job(")
 
 
 def starts_blender(item) -> bool:

@@ -24,20 +24,11 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from conftest import ROOT, run_cli
+from conftest import ROOT, cli_error, run_cli
 from shapenetcoco import catalog, cameras, cli, meshprep, options
 from shapenetcoco.io.exr import read_channels
 
 GEN = cli.generate.name
-
-
-def cli_error(*args) -> str:
-    """The one stderr line of a refused command (in process: no Blender, no subprocess)."""
-    result = CliRunner().invoke(cli.main, [str(a) for a in args])
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    return lines[0]
 
 
 @pytest.fixture

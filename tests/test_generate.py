@@ -19,7 +19,7 @@ import pytest
 from PIL import Image
 from scipy import ndimage
 
-from conftest import ROOT, SMALL, instances, run_cli
+from conftest import ROOT, SMALL, instances, render_job, run_cli
 from shapenetcoco.io.exr import read_channels
 from shapenetcoco.colour import linear_to_srgb
 from shapenetcoco.sources.backgrounds import open_source
@@ -274,7 +274,6 @@ def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
 def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
     from shapenetcoco import catalog, meshprep, plan
-    from shapenetcoco.render import WorkerProcess
     from shapenetcoco.settings import RenderSettings
     from shapenetcoco.sources.items import MeshItem
 
@@ -283,12 +282,7 @@ def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     item = MeshItem("chairs", "03001627", "chair", path=real_meshes / "children_chair" / "model.obj")
     mesh = meshprep.prepare(item, tmp_path, None)
     job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"))
-    (tmp_path / "job.json").write_text(json.dumps(job))
-    worker = WorkerProcess(tmp_path / "worker.log")
-    try:
-        worker.run(tmp_path / "job.json", 300)
-    finally:
-        worker.close()
+    render_job(job, tmp_path)
     for view in range(2):
         alpha = read_channels(tmp_path / "raw" / f"rgb_{view:04d}.exr")["A"]
         mask = read_channels(tmp_path / "raw" / f"peel_{view:04d}.exr")["hits.X"] > 0.5

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import render_job
 from shapenetcoco.io.exr import read_channels
 from shapenetcoco.jobschema import JOB_VERSION, JobError, check_job
-from shapenetcoco.render import WorkerProcess
 
 pytestmark = pytest.mark.blender
 
@@ -71,12 +71,7 @@ def test_rotating_the_panorama_moves_the_lit_side(tmp_path):
     # rotation @ d is the panorama direction of world direction d; the disc is at panorama +X
     rotations = [rot_y(0.0), rot_y(180.0), rot_y(90.0)]  # light from world +X, -X, +Z
     job = sphere_job(tmp_path, rotations)
-    (tmp_path / "job.json").write_text(json.dumps(job))
-    worker = WorkerProcess(tmp_path / "worker.log")
-    try:
-        worker.run(tmp_path / "job.json", 300)
-    finally:
-        worker.close()
+    render_job(job, tmp_path)
     thirds = []
     for view in range(3):
         rgb = read_channels(tmp_path / "raw" / f"rgb_{view:04d}.exr")
@@ -126,12 +121,7 @@ def test_planned_lighting_agrees_with_the_background(tmp_path):
     item = MeshItem("balls", "n0000000", "sphere", path=mesh_file)
     mesh = meshprep.prepare(item, tmp_path, None)
     job, meta, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"), BundledPanoramas(panos))
-    (tmp_path / "job.json").write_text(json.dumps(job))
-    worker = WorkerProcess(tmp_path / "worker.log")
-    try:
-        worker.run(tmp_path / "job.json", 300)
-    finally:
-        worker.close()
+    render_job(job, tmp_path)
     checked = 0
     for view, view_meta in zip(job["views"], meta):
         spec = view_meta["background"]

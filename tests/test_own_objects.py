@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
-from click.testing import CliRunner
 from PIL import Image
 
-from conftest import SMALL, instances, run_cli
+from conftest import SMALL, cli_error, instances, run_cli
 from shapenetcoco import catalog, cli, contract
 from shapenetcoco.options import ArgError
 from shapenetcoco.sources.select import find_items, open_backgrounds
@@ -29,15 +28,6 @@ BOX = ("v -0.5 -0.3 -0.4\nv 0.5 -0.3 -0.4\nv 0.5 0.3 -0.4\nv -0.5 0.3 -0.4\n"
        "f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\n"
        "f 2 3 7\nf 2 7 6\nf 3 4 8\nf 3 8 7\nf 4 1 5\nf 4 5 8\n")
 COLOURS = {1: (40, 160, 60), 2: (200, 60, 30)}
-
-
-def cli_error(*args) -> str:
-    """The one stderr line of a refused command (in process: no Blender)."""
-    result = CliRunner().invoke(cli.main, [str(a) for a in args])
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    return lines[0]
 
 
 def write_bop_ply(path: Path, mesh: trimesh.Trimesh, colour) -> None:

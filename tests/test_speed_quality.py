@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
+from conftest import planes_mesh
 from shapenetcoco import meshprep, options, plan
 from shapenetcoco.io.exr import read_channels
 from shapenetcoco.jobschema import JobError, check_job
@@ -28,18 +28,6 @@ from shapenetcoco.settings import QUALITY
 from shapenetcoco.sources.items import MeshItem
 
 W, H = 128, 96
-
-
-def planes(path: Path, n: int = 12) -> Path:
-    """n parallel squares stacked along z: n hits per ray through them."""
-    verts, faces = [], []
-    for i in range(n):
-        z = -0.5 + i / (n - 1)
-        base = len(verts)
-        verts += [(-0.5, -0.4, z), (0.5, -0.4, z), (0.5, 0.4, z), (-0.5, 0.4, z)]
-        faces += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
-    trimesh.Trimesh(np.array(verts), np.array(faces), process=False).export(str(path))
-    return path
 
 
 def job_for(tmp_path: Path, item: MeshItem, source, variant="plain", views=3, layers=1, sampling=None, **render):
@@ -104,7 +92,7 @@ def test_cropped_renders_equal_the_whole_image(tmp_path, worker):
 
 
 def test_one_render_peel_equals_two_renders_for_many_hits(tmp_path, worker):
-    item = MeshItem("chairs", "03001627", "planes", path=planes(tmp_path / "planes.obj"))
+    item = MeshItem("chairs", "03001627", "planes", path=planes_mesh(tmp_path / "planes.obj"))
     # the planes are stacked along z, the front: rays from azimuths near 0 cross all 12
     job = job_for(tmp_path, item, None, layers=3, rgb=False, sampling={"elevation": "0,10", "azimuth": "-20,20"})
     two, _ = run(tmp_path, worker, job, "two", peel_mode="two_pass", crop=False)

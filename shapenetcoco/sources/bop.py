@@ -18,13 +18,13 @@ the unit is recorded (:data:`UNITS`) in dataset.json's and every manifest line's
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from ..catalog import Category
+from ..io.jsonfile import read_json
 from .items import MeshItem
 
 MODEL_FOLDERS = ("models", "models_eval")  # in the order they are looked for
@@ -76,14 +76,7 @@ def _number(value) -> bool:
 
 def read_info(path: Path) -> dict[int, dict]:
     """object id -> entry of a ``models_info.json``; BopError naming the file and the entry."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise BopError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})") from None
-    except UnicodeDecodeError:
-        raise BopError(f"{path}: not UTF-8 text") from None
-    except OSError as exc:
-        raise BopError(f"{path} cannot be read ({exc.strerror or exc})") from None
+    data = read_json(path, BopError)
     if not isinstance(data, dict) or not data:
         raise BopError(f"{path}: expected an object of object ids, e.g. {{\"1\": {{\"diameter\": 172.1, ...}}}}")
     info: dict[int, dict] = {}
