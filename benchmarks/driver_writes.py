@@ -30,7 +30,8 @@ from shapenetcoco import composite, meshprep, plan  # noqa: E402
 from shapenetcoco.render import WorkerProcess  # noqa: E402
 from shapenetcoco.sources.backgrounds import open_source  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
-from view_phases import scaled_preset, write_warmup  # noqa: E402
+import common  # noqa: E402
+from view_phases import write_warmup  # noqa: E402
 
 
 def main() -> None:
@@ -42,7 +43,7 @@ def main() -> None:
     ap.add_argument("--per-core", type=float, default=0.770,
                     help="views/s of one one-thread worker (benchmarks/throughput.py, '1 x 1')")
     args = ap.parse_args()
-    config = scaled_preset(args.width, args.height, args.views)
+    config = common.preset("coco", args.views, args.width, args.height)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         item = MeshItem("cars", "02958343", "bench-car", procedural=("cars", 0, 0))

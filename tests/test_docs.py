@@ -116,3 +116,17 @@ def test_two_commands_section_keeps_the_ci_commands():
     section = match.group(1)
     assert "pip install -e '.[test]'" in section
     assert "python -m pytest" in section
+
+
+def test_every_benchmark_script_starts():
+    """The commands benchmarks/README.md prints stay runnable: each script imports what it
+    uses (from the package and from its sibling scripts) and answers --help."""
+    import subprocess
+    import sys
+
+    scripts = sorted(p for p in (ROOT / "benchmarks").glob("*.py") if p.name != "common.py")
+    assert len(scripts) >= 8
+    for script in scripts:
+        done = subprocess.run([sys.executable, str(script), "--help"], cwd=ROOT, capture_output=True, text=True,
+                              timeout=120)
+        assert done.returncode == 0 and "usage:" in done.stdout, (script.name, done.stderr[-500:])
