@@ -80,3 +80,24 @@ def pin_to_one_core() -> int | None:
     core = max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
     return core
+
+
+def checkout(rev: str, folder: Path) -> Path:
+    """Git revision ``rev`` of the package, its Blender scripts and manifests, extracted below
+    ``folder`` (once) and laid out as the wheel installs them, so ``python -m
+    shapenetcoco.cli`` run there, or its ``blender_scripts/worker.py``, uses only that
+    revision's code. The repository's git state is not touched."""
+    import subprocess
+    import tarfile
+
+    target = folder / f"checkout_{rev}"
+    if not target.exists():
+        archive = folder / f"{rev}.tar"
+        subprocess.run(["git", "archive", "-o", str(archive), rev, "shapenetcoco", "blender_scripts", "manifests"],
+                       cwd=ROOT, check=True)
+        with tarfile.open(archive) as tar:
+            tar.extractall(target)
+        for sub in ("blender_scripts", "manifests"):  # subpackages in the wheel (pyproject package-dir)
+            if (target / sub).is_dir():
+                (target / "shapenetcoco" / sub).symlink_to(target / sub, target_is_directory=True)
+    return target

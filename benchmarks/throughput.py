@@ -32,26 +32,12 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 FULL_VIEWS = 14_000 * 20  # ShapeNetCOCO: ~14,000 instances x 20 views
 PHASES = ("rgb", "peel", "peel_last", "write", "prepare", "finalize")
-
-
-def checkout(rev: str, folder: Path) -> Path:
-    """Revision ``rev`` of the package, its Blender scripts and manifests, laid out below
-    ``folder`` as the wheel installs them, so ``python -m shapenetcoco.cli`` run there uses
-    only that revision's code."""
-    import tarfile
-
-    target = folder / f"checkout_{rev}"
-    archive = folder / f"{rev}.tar"
-    subprocess.run(["git", "archive", "-o", str(archive), rev, "shapenetcoco", "blender_scripts", "manifests"],
-                   cwd=ROOT, check=True)
-    with tarfile.open(archive) as tar:
-        tar.extractall(target)
-    for sub in ("blender_scripts", "manifests"):  # the package's subpackages in the wheel (pyproject package-dir)
-        (target / "shapenetcoco" / sub).symlink_to(target / sub, target_is_directory=True)
-    return target
 
 
 def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool, cwd: Path = ROOT) -> dict:
@@ -95,7 +81,7 @@ def main() -> None:
         configs += [("before 1 x 1", 1, 1, True), (f"before {args.max_workers} x 1", args.max_workers, 1, True)]
     runs: dict[str, list[dict]] = {c[0]: [] for c in configs}
     with tempfile.TemporaryDirectory() as tmp:
-        before = checkout(args.before_rev, Path(tmp)) if args.before_rev else None
+        before = common.checkout(args.before_rev, Path(tmp)) if args.before_rev else None
         for rep in range(args.repeats):
             for label, workers, threads, pin in configs:
                 cwd = before if label.startswith("before") else ROOT

@@ -176,21 +176,6 @@ class RevisionWorker(WorkerProcess):
             render_module.WORKER_SCRIPT = saved
 
 
-def checkout(rev: str, folder: Path) -> Path:
-    """``blender_scripts/worker.py`` of git revision ``rev``, extracted below ``folder``."""
-    import subprocess
-    import tarfile
-
-    target = folder / f"checkout_{rev}"
-    if not target.exists():
-        archive = folder / f"{rev}.tar"
-        subprocess.run(["git", "archive", "-o", str(archive), rev, "blender_scripts", "shapenetcoco"],
-                       cwd=common.ROOT, check=True)
-        with tarfile.open(archive) as tar:
-            tar.extractall(target)
-    return target / "blender_scripts" / "worker.py"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=5)
@@ -226,7 +211,7 @@ def main() -> None:
             worker.run(write_warmup(work, mesh), 600)  # import bpy once, as a long run does
             before_worker = worker
             if args.before_rev:
-                before_worker = RevisionWorker(checkout(args.before_rev, tmp), work / "before.log", threads=args.threads)
+                before_worker = RevisionWorker(common.checkout(args.before_rev, tmp) / "blender_scripts" / "worker.py", work / "before.log", threads=args.threads)
                 before_worker.run(write_warmup(work, mesh), 600)
             runs: dict[str, list[dict]] = {p: [] for p in PATHS}
             for rep in range(args.repeats):
@@ -235,7 +220,7 @@ def main() -> None:
             worker.close()
             before_worker.close()
             if not args.no_baseline:
-                base_worker = (RevisionWorker(checkout(args.before_rev, tmp), work / "base.log", threads=args.threads)
+                base_worker = (RevisionWorker(common.checkout(args.before_rev, tmp) / "blender_scripts" / "worker.py", work / "base.log", threads=args.threads)
                                if args.before_rev else WorkerProcess(work / "base.log", threads=args.threads))
                 runs["baseline"] = render(*jobs["baseline"], work, base_worker, "baseline", True)
                 base_worker.close()

@@ -9,6 +9,7 @@ writes. Everything it needs is in a picklable :class:`BuildSpec`.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -88,15 +89,25 @@ def partial_dir(out: Path, key: str) -> Path:
     return Path(out) / contract.PARTIAL_DIR / contract.partial_name(key)
 
 
+@functools.lru_cache(maxsize=1)
+def _bundled_panorama_dir() -> Path | None:
+    """The resolved folder of bpy's bundled panoramas (None without one), looked up once."""
+    from .sources.backgrounds import BackgroundError
+    from .sources.backgrounds.panoramas import find_bundled_panorama_dir
+
+    try:
+        return find_bundled_panorama_dir().resolve()
+    except BackgroundError:
+        return None
+
+
 def portable_panorama(path: str) -> str:
     """A lighting panorama's path as stored: a bundled one by package name
     (``bpy:datafiles/studiolights/world/<name>``), any other as it is."""
-    from .sources.backgrounds import BackgroundError
-    from .sources.backgrounds.panoramas import BUNDLED_NAME, find_bundled_panorama_dir
+    from .sources.backgrounds.panoramas import BUNDLED_NAME
 
-    try:
-        bundled = find_bundled_panorama_dir().resolve()
-    except BackgroundError:
+    bundled = _bundled_panorama_dir()
+    if bundled is None:
         return path
     return f"{BUNDLED_NAME}/{Path(path).name}" if Path(path).parent.resolve() == bundled else path
 

@@ -303,9 +303,9 @@ class TextureStage:
             return None
         name = f"tex_{self._count:03d}.{BLENDER_FORMATS.get(fmt, 'png')}"
         self._count += 1
+        if (self.out / name).exists() or (self.out / name).is_symlink():
+            raise FileExistsError(f"{self.out / name} exists: the stage's folder must start empty")
         if fmt in BLENDER_FORMATS:
-            if (self.out / name).exists() or (self.out / name).is_symlink():
-                raise FileExistsError(f"{self.out / name} exists: the stage's folder must start empty")
             os.replace(incoming, self.out / name)
             self._written.discard(incoming)
             self._written.add(self.out / name)

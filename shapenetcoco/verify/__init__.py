@@ -43,7 +43,6 @@ import click
 import numpy as np
 
 from .. import contract
-from ..meshprep import SHAPENET_FRAME, to_shapenet_frame
 from .instance import check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
 from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset
@@ -62,35 +61,9 @@ def reading_record(record: dict) -> dict:
 
 
 def _check_one(args):
-    """One instance's checks. A ``--meshes`` source with other axes (``--up``/``--front``) was
-    rendered rotated into ShapeNet's frame: the checks against the mesh get the mesh rotated
-    the same way (a copy in a temporary folder)."""
+    """One instance's checks."""
     out, record, meta, quick, tol, mesh_root = args
-    record = reading_record(record)
-    source = record.get("source")
-    axes = (source.get("up", "y"), source.get("front", "-z")) if isinstance(source, dict) else None
-    if quick or axes is None or tuple(axes) == SHAPENET_FRAME:
-        return check_instance(out, record, meta, quick, tol, mesh_root)
-    import tempfile
-
-    import trimesh
-
-    from .mesh import find_mesh
-
-    path, _ = find_mesh(out, record, mesh_root)
-    if path is None:
-        return check_instance(out, record, meta, quick, tol, mesh_root)
-    with tempfile.TemporaryDirectory(prefix="shapenetcoco-verify-") as tmp:
-        try:
-            mesh = trimesh.load(str(path), force="mesh", process=False, skip_materials=True)
-            rotated = trimesh.Trimesh(to_shapenet_frame(mesh.vertices, *axes), mesh.faces, process=False)
-            copy = Path(tmp) / f"{record.get('model_id', 'model')}.ply"
-            rotated.export(str(copy))
-            record = dict(record, source=str(copy))
-            mesh_root = None
-        except Exception:  # a mesh that does not load: the checks name it as they load it
-            pass
-        return check_instance(out, record, meta, quick, tol, mesh_root)
+    return check_instance(out, reading_record(record), meta, quick, tol, mesh_root)
 
 
 def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = True,

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import contract, geometry
+from ..meshprep import SHAPENET_FRAME, to_shapenet_frame
 
 # The shaded RGB render's pixel filter (blender_scripts/scene_setup.py, set_shading_quality:
 # ``pixel_filter_type = "BLACKMAN_HARRIS"``, ``filter_width = 1.5``; EEVEE's default film filter
@@ -113,8 +114,19 @@ def mesh_candidates(mesh_root: Path, record: dict, recorded: Path):
             yield found
 
 
+def source_axes(record: dict) -> tuple[str, str]:
+    """(up, front) of the source mesh's file as ``--up``/``--front`` recorded them (ShapeNet's
+    frame when the source records none)."""
+    source = record.get("source")
+    if not isinstance(source, dict):
+        return SHAPENET_FRAME
+    return (str(source.get("up", SHAPENET_FRAME[0])), str(source.get("front", SHAPENET_FRAME[1])))
+
+
 class InstanceMesh:
-    """An instance's mesh, found and loaded on first use, then kept for its other checks.
+    """An instance's mesh, found and loaded on first use, then kept for its other checks; a
+    ``--meshes``/``--bop`` source with other axes is rotated into ShapeNet's frame, as it
+    was rendered.
 
     ``get()`` returns the ``trimesh.Trimesh`` or None; ``path`` is the file used,
     ``reason`` why there is none (not found, or it does not load).
@@ -140,6 +152,9 @@ class InstanceMesh:
                     mesh = trimesh.load(str(self.path), force="mesh", process=False, skip_materials=True)
                     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
                         raise ValueError("no faces")
+                    axes = source_axes(self.record)
+                    if axes != SHAPENET_FRAME:  # rendered rotated into ShapeNet's frame: so are the checks
+                        mesh = trimesh.Trimesh(to_shapenet_frame(mesh.vertices, *axes), mesh.faces, process=False)
                     self._mesh = mesh
                 except Exception as exc:  # trimesh raises many types on bad files
                     self.load_error = f"{type(exc).__name__}: {exc}"
