@@ -410,6 +410,30 @@ def test_bad_arguments_exit_2(tiny, tmp_path):
     assert r.exit_code == 2 and "CHECKPOINT" in r.output
 
 
+def test_train_takes_the_category_a_mesh_dataset_was_made_with(tmp_path):
+    """A category outside manifests/categories.json (``--meshes --category "Coffee Mugs"``, folder
+    id the slug coffee_mugs) is found by its name, in any case, or by its folder id."""
+    import trimesh
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i in range(4):
+        trimesh.creation.cylinder(radius=0.3 + 0.05 * i, height=0.8, sections=16).export(str(meshes / f"m{i}.ply"))
+    data = tmp_path / "data"
+    run_cli("generate", data, "--meshes", meshes, "--category", "Coffee Mugs", "--variant", "plain",
+            "--views", 2, "--width", 64, "--height", 48, "--samples", 2, "--no-progress", "--split", "1,0,0")
+    assert json.loads((data / "dataset.json").read_text())["categories"]["Coffee Mugs"]["synset"] == "coffee_mugs"
+    for given in ("Coffee Mugs", "coffee mugs", "coffee_mugs"):
+        assert [i.synset for i in list_instances(data, "train", given)] == ["coffee_mugs"] * 4
+    r = invoke("model", "train", data, "--out", tmp_path / "run", "--category", "coffee mugs", "--epochs", 1,
+               *SMALL)
+    assert r.exit_code == 0, r.output
+    assert "epoch 1/1: train loss" in r.output and (tmp_path / "run" / "last.pt").is_file()
+    r = invoke("model", "train", data, "--out", tmp_path / "x", "--category", "boats")
+    assert r.exit_code == 2 and "unknown category 'boats'" in r.output
+    assert "this dataset's own categories: Coffee Mugs" in r.output
+
+
 def test_without_torch_one_line_and_exit_2(tmp_path):
     code = ("import sys; sys.modules['torch'] = None\n"
             "from shapenetcoco.cli import run\n"

@@ -56,7 +56,8 @@ def command() -> None:
 @click.argument("data", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Run folder: last.pt (checkpoint, resumed by the same command) and log.jsonl.")
-@click.option("--category", help="Category name or synset (default: every category of DATA).")
+@click.option("--category", help="Category name, alias or synset, or a --category name DATA was made with "
+                   "(default: every category of DATA).")
 @click.option("--mode", type=click.Choice(["single", "multi"]), default="single", show_default=True,
               help="Single-view SegNet, or the multi-view network (shared weights, mean subtraction).")
 @click.option("--views", type=int, default=5, show_default=True,
@@ -89,10 +90,6 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
 
     wh = _size("train", size)
     try:
-        if category is not None:
-            from ..catalog import resolve_category
-
-            resolve_category(category)
         found = list_instances(data, "train", category)
     except (FileNotFoundError, ValueError) as exc:
         _fail("train", f"DATA: {exc}" if isinstance(exc, FileNotFoundError) else f"--category: {exc}")

@@ -54,23 +54,58 @@ class Instance:
         return contract.instance_key(self.synset, self.model_id)
 
 
-def resolve_synset(category: str | None) -> str | None:
-    """A category name, alias or synset -> synset (None: every category)."""
+def resolve_synset(category: str | None, root: str | Path | None = None) -> str | None:
+    """The folder id (synset or slug) of a category, None for every category.
+
+    ``category`` is looked up first among the categories dataset ``root`` records as its own
+    (``dataset.json`` ``categories``: any ``--category`` name, matched case-insensitively, or
+    its folder id), then in manifests/categories.json (name, alias or synset). ValueError
+    naming the dataset's categories otherwise."""
     if category is None:
         return None
-    from ..catalog import resolve_category
+    from ..catalog import resolve_category, slug
 
-    return resolve_category(category).synset
+    own = _own_categories(root)
+    keys = {category.strip().lower()}
+    try:
+        keys.add(slug(category))
+    except ValueError:
+        pass
+    for name, record in own.items():
+        if keys & {name.lower(), str(record["synset"]).lower()}:
+            return record["synset"]
+    try:
+        return resolve_category(category).synset
+    except ValueError as exc:
+        if not own:
+            raise
+        names = ", ".join(sorted(own))
+        raise ValueError(f"{exc}; this dataset's own categories: {names}") from None
+
+
+def _own_categories(root: str | Path | None) -> dict:
+    """``dataset.json`` ``categories`` of ``root``: {name: {"synset", "id_kind"}} of the categories
+    outside manifests/categories.json ({} when there are none or no dataset.json)."""
+    if root is None or not (Path(root) / contract.DATASET_JSON).is_file():
+        return {}
+    from ..io.jsonfile import read_json
+
+    # a broken dataset.json is a problem of DATA, as a missing split file is (FileNotFoundError)
+    meta = read_json(Path(root) / contract.DATASET_JSON, FileNotFoundError)
+    cats = meta.get("categories") if isinstance(meta, dict) else None
+    if not isinstance(cats, dict):
+        return {}
+    return {str(k): v for k, v in cats.items() if isinstance(v, dict) and "synset" in v}
 
 
 def list_instances(root: str | Path, split: str, category: str | None = None) -> list[Instance]:
-    """Instances of ``splits/<split>.txt`` whose folder exists, of one category (name or
-    synset) or all; in the split file's order."""
+    """Instances of ``splits/<split>.txt`` whose folder exists, of one category (as
+    :func:`resolve_synset` finds it in ``root``) or all; in the split file's order."""
     root = Path(root)
     split_file = root / contract.split_list_rel(split)
     if not split_file.is_file():
         raise FileNotFoundError(f"{split_file} not found (not a dataset folder?)")
-    synset = resolve_synset(category)
+    synset = resolve_synset(category, root)
     out = []
     for line in split_file.read_text().splitlines():
         line = line.strip()
