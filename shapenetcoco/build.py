@@ -15,7 +15,7 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Callable
 
 from . import composite, contract, meshprep, plan
@@ -114,11 +114,17 @@ def portable_panorama(path: str) -> str:
 
 def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
     """The mesh path as stored: relative to OUT for meshes the dataset carries, else the
-    input file (absolute; a converted PLY/GLB/OFF/STL names its original)."""
+    input file (a converted PLY/GLB/OFF/STL names its original) as the manifest's ``source``
+    names it, its root as given on the command line and the file below it; absolute only
+    for an item made by hand (no ``given``)."""
     try:
         return str(contract.source_rel(item.key) / path.relative_to(partial / "source"))
     except ValueError:
-        return os.path.realpath(item.path)
+        pass
+    if item.given is not None:
+        root, rel = item.given
+        return str(PurePosixPath(root) / rel)
+    return os.path.realpath(item.path)
 
 
 def source_record(item: MeshItem) -> str | dict:

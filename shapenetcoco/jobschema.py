@@ -17,7 +17,10 @@ default given.
     ``"<synset>/<model_id>"`` of the instance. Written by the driver for
     people reading a job; the worker does not read it and it is not checked.
 ``mesh`` (object, required)
-    ``path`` (str): absolute path of the prepared OBJ (must be a file).
+    ``path`` (str): absolute path of the prepared OBJ (must be a file). The copy kept in
+    ``OUT/jobs/`` names it portably instead (``build.portable_mesh_path``): below ``sources/``
+    relative to OUT for a mesh the dataset carries, else the input file as the manifest's
+    ``source`` names it (its root as given on the command line, the file below it).
 ``nocs`` (object, required): the NOCS frame, ``nocs = (p - centre) / diagonal + 0.5``.
     ``centre`` (3 numbers, mesh units): centre of the mesh's bounding box.
     ``diagonal`` (number > 0, mesh units): length of the bounding box's diagonal.

@@ -479,9 +479,14 @@ def test_records_name_no_folder_of_this_machine(oriented):
     out = oriented / "out_z"
     records = [json.loads((out / "dataset.json").read_text())]
     records += [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines()]
+    # the stored jobs and every view's JSON sidecars too
+    others = sorted({*out.glob("jobs/*/*.json"), *out.glob("*/*/*/*.json")})
+    assert any(p.parts[-3] == "jobs" for p in others) and any(p.name.endswith("Camera.json") for p in others)
     machine = {str(oriented), os.path.realpath(oriented), str(ROOT), sys.prefix, str(Path.home())}
-    for text in (s for record in records for s in strings(record)):
+    for text in (s for record in [*records, *(json.loads(p.read_text()) for p in others)] for s in strings(record)):
         assert not os.path.isabs(text) and not any(m in text for m in machine), text
+    job = json.loads(next(out.glob("jobs/*/*.json")).read_text())
+    assert job["mesh"]["path"] == "meshes_z/thing.obj"       # as the manifest's source names it
     background = records[0]["config"]["background"]
     assert background["kind"] == "photos" and background["root"] == "photos"
     assert (out / "failures.jsonl").read_text() == ""  # written, empty: nothing failed

@@ -29,7 +29,7 @@ def mesh_of(out: Path, record: dict) -> trimesh.Trimesh:
     source = record["source"]
     path = out / "jobs" / record["synset"] / f"{record['model_id']}.json"
     mesh_path = json.loads(path.read_text())["mesh"]["path"]
-    if not Path(mesh_path).is_absolute():
+    if Path(mesh_path).parts[0] == "sources":  # carried by the dataset; else as given (absolute here)
         mesh_path = out / mesh_path
     assert source  # provenance is recorded
     return trimesh.load(str(mesh_path), force="mesh", process=False, skip_materials=True)
