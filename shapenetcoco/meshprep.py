@@ -200,10 +200,43 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
     path = Path(item.path)
     out = fresh_mesh_folder(work / "mesh")
     canon, warnings = canonical(path, Path(item.asset_root or path.parent), out)
+    file_vertices = canon.vertices  # in the file's own axes (to_shapenet_frame makes a new array)
     if item.orientation is not None and tuple(item.orientation) != SHAPENET_FRAME:
         canon.vertices = to_shapenet_frame(canon.vertices, *item.orientation)
         if len(canon.normals):
             canon.normals = to_shapenet_frame(canon.normals, *item.orientation)
     tri, centre, diagonal = check(canon, path)
+    if item.declared_size is not None:
+        mismatch = size_mismatch(file_vertices[np.unique(tri)], *item.declared_size)
+        warnings = [*warnings, *([mismatch] if mismatch else [])]
     obj = objcanon.write(canon, out)
     return PreparedMesh(obj, centre, diagonal, len(tri), len(canon.vertices), tuple(warnings))
+
+
+#: How far a mesh's extents may stray from those its dataset declares, as a fraction of the
+#: declared diameter (BOP's sizes are rounded; its diameter is the largest vertex distance).
+SIZE_TOLERANCE = 0.02
+
+
+def size_mismatch(vertices: np.ndarray, diameter: float, sizes: tuple[float, float, float] | None,
+                  declared_by: str) -> str | None:
+    """None when the ``(n, 3)`` face vertices, in the file's axes, span what ``declared_by``
+    says (``sizes``: the bounding box's sides along x, y, z; without them the box diagonal must
+    lie in ``[diameter, sqrt(3) diameter]``, the bounds of any shape's); else the warning naming
+    both sizes and their ratio."""
+    extent = vertices.max(axis=0) - vertices.min(axis=0)
+    tol = SIZE_TOLERANCE * diameter
+    if sizes is not None:
+        if np.all(np.abs(extent - np.asarray(sizes)) <= tol):
+            return None
+        ratio = float(max(sizes) / max(extent.max(), 1e-300))
+        declared = " x ".join(f"{s:.4g}" for s in sizes)
+    else:
+        diag = float(np.linalg.norm(extent))
+        if diameter - tol <= diag <= 3 ** 0.5 * diameter + tol:
+            return None
+        ratio = diameter / max(diag, 1e-300)
+        declared = f"diameter {diameter:.4g}"
+    spans = " x ".join(f"{e:.4g}" for e in extent)
+    return (f"the mesh spans {spans} but {declared_by} declares {declared} ({ratio:.4g} times the mesh): "
+            "the records give the declared units; check the file's units")

@@ -14,6 +14,8 @@ model id of object 1 is ``obj_000001``, its file ``obj_000001.ply``. Every objec
 have its file; files not listed are not read. BOP models are in millimetres: the cameras,
 clip range and lights of a job are in bounding-box diagonals, so nothing is rescaled, and
 the unit is recorded (:data:`UNITS`) in dataset.json's and every manifest line's ``source``.
+Each model's size in ``models_info.json`` travels with its item (:func:`declared_size`), and
+preparing the mesh warns when the file disagrees (``meshprep.size_mismatch``).
 """
 
 from __future__ import annotations
@@ -120,5 +122,13 @@ def list_models(found: BopModels, category_of: Callable[[int], Category], limit:
         per_category[cat.synset] = count + 1
         items.append(MeshItem(cat.name, cat.synset, found.model_id(obj_id), path=found.path(obj_id),
                               asset_root=found.models,
-                              source_extra=(("kind", "bop"), ("object_id", obj_id), ("units", UNITS))))
+                              source_extra=(("kind", "bop"), ("object_id", obj_id), ("units", UNITS)),
+                              declared_size=declared_size(found, obj_id)))
     return items
+
+
+def declared_size(found: BopModels, obj_id: int) -> tuple[float, tuple[float, float, float] | None, str]:
+    """What ``models_info.json`` says of an object's size (MeshItem.declared_size)."""
+    entry = found.info[obj_id]
+    sizes = tuple(float(entry[f"size_{a}"]) for a in "xyz") if all(f"size_{a}" in entry for a in "xyz") else None
+    return float(entry["diameter"]), sizes, f"{found.models / INFO} (object {obj_id}, {UNITS})"

@@ -61,6 +61,10 @@ class MeshItem:
     # (key, value) pairs the manifest's "source" gets besides those of build.source_record, e.g.
     # (("kind", "bop"), ("object_id", 1), ("units", "mm")) for a BOP model (generate.source_of)
     source_extra: tuple[tuple[str, object], ...] = ()
+    # the size a dataset declares for the mesh, in the file's units: (diameter, (size_x, size_y,
+    # size_z) or None, who declares it), e.g. a BOP models_info.json entry; meshprep.prepare warns,
+    # naming both, when the file disagrees (a model in metres listed in millimetres). None: unknown
+    declared_size: tuple[float, tuple[float, float, float] | None, str] | None = None
 
     @property
     def key(self) -> str:
