@@ -399,6 +399,39 @@ def test_train_eval_predict_cli(tiny, tmp_path):
             assert pts.shape[1] == 3 and ((pts >= 0) & (pts <= 1)).all()
 
 
+def test_train_cli_ablation_options(tiny, tmp_path):
+    """--first-views, --init-from, --pe, --pe-at and --running-bn reach the run's config; a
+    multi-view run started from a single-view one begins with its weights; misuse is one line."""
+    from shapenetcoco.model.train import load_checkpoint
+
+    single, multi = tmp_path / "single", tmp_path / "multi"
+    r = invoke("model", "train", tiny, "--out", single, "--category", "cars", "--epochs", 1, "--first-views", 2,
+               *SMALL)
+    assert r.exit_code == 0, r.output
+    # a learning rate of 1e-30 leaves the weights where --init-from put them
+    r = invoke("model", "train", tiny, "--out", multi, "--category", "cars", "--mode", "multi", "--views", 2,
+               "--first-views", 2, "--init-from", single, "--pe", "scaled", "--pe-at", "encoder", "--running-bn",
+               "--epochs", 1, "--lr", "1e-30", *SMALL)
+    assert r.exit_code == 0, r.output
+    ckpt, start = load_checkpoint(multi), load_checkpoint(single)
+    cfg = ckpt["config"]
+    assert (cfg["pool_views"], cfg["init"], cfg["pe"], cfg["pe_at"], cfg["set_norm"]) == (
+        2, str(single), "scaled", "encoder", False)
+    name = "encoder.0.0.0.weight"
+    assert torch.allclose(ckpt["model"]["net." + name], start["model"][name], rtol=0, atol=1e-20)
+    bad = [
+        (["--mode", "multi", "--views", 2, "--init-from", tmp_path / "none"], "--init-from: " + str(tmp_path / "none")
+         + ": no checkpoint there"),
+        (["--init-from", single], "--init-from: only for a multi-view run"),
+        (["--mode", "multi", "--views", 2, "--init-from", multi], f"--init-from: {multi} is not a single-view run"),
+        (["--mode", "multi", "--views", 3, "--first-views", 2], "--first-views: at least --views"),
+        (["--first-views", 0], "--first-views: must be >= 1"),
+    ]
+    for args, needle in bad:
+        r = invoke("model", "train", tiny, "--out", tmp_path / "x", "--category", "cars", *args, *SMALL)
+        assert r.exit_code == 2 and needle in r.output and len(r.output.strip().splitlines()) == 1, r.output
+
+
 def test_bad_arguments_exit_2(tiny, tmp_path):
     r = invoke("model", "train", tmp_path / "nowhere", "--out", tmp_path / "x")
     assert r.exit_code == 2 and "DATA" in r.output

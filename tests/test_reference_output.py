@@ -1,12 +1,23 @@
-"""The output of a fixed small run is pinned by sha256: a change that moves a pixel, a
-number in a camera file or a byte of a job must update ``fixtures/reference_output.json``
-on purpose (``SHAPENETCOCO_UPDATE_REFERENCE=1 pytest tests/test_reference_output.py``)
-and say why in its commit. Blender versions render differently, so each bpy version
-(3.11: 5.0.1, 3.13: 5.3.x) has its own pinned set.
+"""The output of a fixed small run is pinned: a change that moves a pixel, a number in a
+camera file or a byte of a job must update ``fixtures/reference_output.json`` on purpose
+(``SHAPENETCOCO_UPDATE_REFERENCE=1 pytest tests/test_reference_output.py``) and say why in
+its commit. Blender versions render differently, so each bpy version (3.11: 5.0.1, 3.13:
+5.3.x) has its own pinned set.
 
-Cycles' shaded RGB and OpenImageDenoise pick CPU kernels by instruction set, so
-``Color_00.png`` is compared by hash only on a CPU with the instruction sets the
-fixture was made on, and within 2 levels elsewhere; every other file is exact.
+Floating point differs in its last bits between instruction sets (numpy's and Embree's
+AVX-512 paths against AVX2: a camera angle one ulp off, a ``-0.000000`` for ``0.000000`` in
+an OBJ, a NOCS value one ulp off), so each set holds
+
+* ``exact``: sha256 of every file, one entry per CPU instruction set it was made on: on
+  such a CPU every file must be equal byte for byte;
+* ``portable``: what must hold on any CPU: JSON numbers and OBJ/MTL tokens equal after
+  rounding (9 decimals, then 6 significant digits), the manifest without its files'
+  hashes; every image the same size and channels, with channel means within 0.5 levels
+  (PNG; 2 for the shaded ``Color_00``) or 2e-3 (EXR, with the share of finite values);
+  other files byte for byte. A CPU without an ``exact`` entry is held to this.
+
+Re-pinning on a CPU adds or replaces its own ``exact`` entry; when that changes its own
+pinned bytes (a deliberate change), the entries of other CPUs are dropped as stale.
 """
 
 from __future__ import annotations
@@ -18,9 +29,11 @@ from importlib import metadata
 from pathlib import Path
 
 import pytest
+import numpy as np
 from PIL import Image
 
 from conftest import run_cli
+from shapenetcoco.io.exr import read_channels
 
 FIXTURE = Path(__file__).parent / "fixtures" / "reference_output.json"
 COMMON = ["--limit", "1", "--views", "2", "--width", "64", "--height", "48", "--samples", "4",
@@ -44,15 +57,113 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def output_files(out: Path) -> list[tuple[str, Path]]:
+    return [(path.relative_to(out).as_posix(), path) for path in sorted(out.rglob("*"))
+            if path.is_file() and path.relative_to(out).as_posix() not in SKIP
+            and not path.relative_to(out).as_posix().startswith(".logs/")]
+
+
+def config_of(out: Path) -> dict:
+    return json.loads((out / "dataset.json").read_text())["config"]
+
+
 def digest(out: Path) -> dict:
-    files = {}
-    for path in sorted(out.rglob("*")):
-        rel = path.relative_to(out).as_posix()
-        if path.is_file() and rel not in SKIP and not rel.startswith(".logs/"):
-            files[rel] = sha256(path)
-    config = json.loads((out / "dataset.json").read_text())["config"]
-    files["dataset.json#config"] = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+    """rel path -> sha256 of every file (dataset.json: its config only)."""
+    files = {rel: sha256(path) for rel, path in output_files(out)}
+    files["dataset.json#config"] = hashlib.sha256(json.dumps(config_of(out), sort_keys=True).encode()).hexdigest()
     return files
+
+
+def rounded(value):
+    """JSON value with every float rounded to 9 decimals, then 6 significant digits (-0 as 0),
+    and the manifest's per-file ``sha256``/``bytes`` left out: what one ulp cannot change."""
+    if isinstance(value, float):
+        return float(f"{round(value, 9):.6g}") + 0.0
+    if isinstance(value, list):
+        return [rounded(v) for v in value]
+    if isinstance(value, dict):
+        return {k: rounded(v) for k, v in value.items() if k not in ("sha256", "bytes")}
+    return value
+
+
+def text_digest(lines) -> str:
+    return hashlib.sha256(json.dumps(list(lines), sort_keys=True).encode()).hexdigest()
+
+
+def obj_token(token: str):
+    try:
+        return rounded(float(token))
+    except ValueError:
+        return token
+
+
+def portable_summary(rel: str, path: Path) -> dict:
+    """What of one file holds on any CPU (module docstring)."""
+    suffix = path.suffix.lower()
+    if suffix in (".json", ".jsonl"):
+        lines = path.read_text().splitlines() if suffix == ".jsonl" else [path.read_text()]
+        return {"json": text_digest(rounded(json.loads(line)) for line in lines if line.strip())}
+    if suffix in (".obj", ".mtl"):
+        return {"tokens": text_digest([obj_token(t) for t in line.split()] for line in path.read_text().splitlines())}
+    if suffix == ".png":
+        with Image.open(path) as img:
+            pixels = np.asarray(img, dtype=np.float64).reshape(img.size[1], img.size[0], -1)
+            return {"png": [img.size[0], img.size[1], img.mode], "mean": pixels.mean(axis=(0, 1)).tolist()}
+    if suffix == ".exr":
+        channels = read_channels(path)
+        stats = {}
+        for name, data in sorted(channels.items()):
+            finite = np.isfinite(data)
+            stats[name] = [float(finite.mean()), float(data[finite].mean()) if finite.any() else 0.0]
+        first = next(iter(channels.values()))
+        return {"exr": list(first.shape), "channels": stats}
+    return {"sha256": sha256(path)}
+
+
+def portable(out: Path) -> dict:
+    files = {rel: portable_summary(rel, path) for rel, path in output_files(out)}
+    files["dataset.json#config"] = {"json": text_digest([rounded(config_of(out))])}
+    return files
+
+
+def close(a: float, b: float, tol: float) -> bool:
+    return abs(a - b) <= tol * max(1.0, abs(b))
+
+
+def portable_problems(rel: str, have: dict, pinned: dict) -> list[str]:
+    """How ``have`` (this CPU's :func:`portable_summary`) differs from the pinned one."""
+    if set(have) != set(pinned):
+        return [f"{rel}: kind {sorted(have)} != pinned {sorted(pinned)}"]
+    if "mean" in pinned:
+        if have["png"] != pinned["png"]:
+            return [f"{rel}: image {have['png']} != pinned {pinned['png']}"]
+        tol = 2.0 if rel.endswith("Color_00.png") else 0.5
+        if not all(abs(a - b) <= tol for a, b in zip(have["mean"], pinned["mean"])):
+            return [f"{rel}: channel means {have['mean']} != pinned {pinned['mean']} (within {tol} levels)"]
+        return []
+    if "channels" in pinned:
+        if have["exr"] != pinned["exr"] or sorted(have["channels"]) != sorted(pinned["channels"]):
+            return [f"{rel}: EXR size or channels differ from the pinned ones"]
+        return [f"{rel}: channel {name}: (finite share, mean) {have['channels'][name]} != pinned {stats}"
+                for name, stats in pinned["channels"].items()
+                if not all(close(a, b, 2e-3) for a, b in zip(have["channels"][name], stats))]
+    return [] if have == pinned else [f"{rel}: {next(iter(have.values()))[:12]} != pinned "
+                                      f"{next(iter(pinned.values()))[:12]} ({next(iter(pinned))})"]
+
+
+def update(fixture: dict, bpy: str, got: dict, summaries: dict) -> None:
+    """Pin this CPU's output (module docstring: who keeps whose entries)."""
+    fixture["args"] = {"common": COMMON, **RUNS}
+    entry = fixture["by_bpy"].get(bpy, {})
+    if "sha256" in entry:  # the layout before instruction sets were told apart
+        entry = {"exact": [{"cpu_isa": entry["cpu_isa"], "sha256": entry["sha256"]}]}
+    exact = entry.get("exact", [])
+    mine = [e for e in exact if e["cpu_isa"] == cpu_isa()]
+    if mine and mine[0]["sha256"] != got:
+        exact = []
+    others = [e for e in exact if e["cpu_isa"] != cpu_isa()]
+    fixture["by_bpy"][bpy] = {"exact": [*others, {"cpu_isa": cpu_isa(), "sha256": got}], "portable": summaries}
+    FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -65,35 +176,63 @@ def outputs(tmp_path_factory) -> dict[str, Path]:
     return made
 
 
-def test_output_matches_pinned_sha256(outputs):
+def compare(portable_pins: dict, exact: dict | None, got: dict, summaries: dict) -> list[str]:
+    """Problems of this run's output against the pins: file lists always, then sha256 where
+    ``exact`` (this CPU's pin) is given, else the portable summaries."""
+    problems = []
+    for name, files in portable_pins.items():
+        if sorted(summaries[name]) != sorted(files):
+            problems.append(f"{name}: file list differs: missing {sorted(set(files) - set(summaries[name]))}, "
+                            f"extra {sorted(set(summaries[name]) - set(files))}")
+            continue
+        if exact is not None:
+            problems += [f"{name}/{rel}: sha256 {got[name][rel][:12]} != pinned {expected[:12]}"
+                         for rel, expected in exact[name].items() if got[name][rel] != expected]
+        else:
+            for rel, summary in files.items():
+                problems += [f"{name}/{p}" for p in portable_problems(rel, summaries[name][rel], summary)]
+    return problems
+
+
+def test_output_matches_pinned_output(outputs):
     got = {name: digest(out) for name, out in outputs.items()}
+    summaries = {name: portable(out) for name, out in outputs.items()}
     bpy = metadata.version("bpy")
     fixture = json.loads(FIXTURE.read_text()) if FIXTURE.exists() else {"by_bpy": {}}
     if os.environ.get("SHAPENETCOCO_UPDATE_REFERENCE"):
-        fixture["args"] = {"common": COMMON, **RUNS}
-        fixture["by_bpy"][bpy] = {"cpu_isa": cpu_isa(), "sha256": got}
-        FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+        update(fixture, bpy, got, summaries)
     assert fixture["args"] == {"common": COMMON, **RUNS}, "the fixture was made with other arguments"
     if bpy not in fixture["by_bpy"]:
         pytest.skip(f"no output pinned for bpy {bpy} (pinned: {', '.join(fixture['by_bpy'])}); "
                     "pin it with SHAPENETCOCO_UPDATE_REFERENCE=1")
     pinned = fixture["by_bpy"][bpy]
-    same_isa = pinned["cpu_isa"] == cpu_isa()
-    problems = []
-    for name, files in pinned["sha256"].items():
-        have = got[name]
-        if sorted(have) != sorted(files):
-            problems.append(f"{name}: file list differs: missing {sorted(set(files) - set(have))}, "
-                            f"extra {sorted(set(have) - set(files))}")
-            continue
-        for rel, expected in files.items():
-            if have[rel] == expected:
-                continue
-            if rel.endswith("Color_00.png") and not same_isa:
-                with Image.open(outputs[name] / rel) as img:  # shaded: only its size is portable
-                    if img.size != (64, 48):
-                        problems.append(f"{name}/{rel}: size {img.size}")
-                continue
-            problems.append(f"{name}/{rel}: sha256 {have[rel][:12]} != pinned {expected[:12]}")
-    assert not problems, ("output changed; if on purpose, rerun with SHAPENETCOCO_UPDATE_REFERENCE=1:\n"
-                          + "\n".join(problems))
+    exact = next((e["sha256"] for e in pinned["exact"] if e["cpu_isa"] == cpu_isa()), None)
+    problems = compare(pinned["portable"], exact, got, summaries)
+    how = "byte for byte (this CPU's instruction sets are pinned)" if exact is not None else \
+        "within float tolerance (no exact pin for this CPU's instruction sets)"
+    assert not problems, (f"output changed, compared {how}; if on purpose, rerun with "
+                          "SHAPENETCOCO_UPDATE_REFERENCE=1:\n" + "\n".join(problems))
+
+
+def test_portable_comparison_can_fail(outputs, tmp_path):
+    """The tolerant comparison catches what a real change does (a moved number, 64 changed
+    pixels) and lets one ulp pass; this run's output passes it against its own summaries."""
+    summaries = {name: portable(out) for name, out in outputs.items()}
+    assert compare(summaries, None, {}, summaries) == []
+    out = outputs["plain"]
+    rel, path = next((r, p) for r, p in output_files(out) if r.endswith("_Camera.json"))
+    pinned = portable_summary(rel, path)
+    camera = json.loads(path.read_text())
+    moved = tmp_path / "moved_Camera.json"
+    moved.write_text(json.dumps(dict(camera, K=[[v * 1.001 for v in row] for row in camera["K"]])))
+    assert portable_problems(rel, portable_summary(rel, moved), pinned)
+    ulp = tmp_path / "ulp_Camera.json"
+    ulp.write_text(json.dumps(dict(camera, K=[[float(np.nextafter(v, 1e9)) for v in row] for row in camera["K"]])))
+    assert portable_problems(rel, portable_summary(rel, ulp), pinned) == []
+    rel, path = next((r, p) for r, p in output_files(out) if r.endswith("NOXRayTL_00.png"))
+    with Image.open(path) as img:
+        pixels = np.asarray(img).copy()
+    pixels[:8, :8] = 0  # 64 pixels black: the mean moves by about 5 levels
+    Image.fromarray(pixels).save(tmp_path / "x_NOXRayTL_00.png")
+    assert portable_problems(rel, portable_summary(rel, tmp_path / "x_NOXRayTL_00.png"),
+                             portable_summary(rel, path))

@@ -94,6 +94,16 @@ def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
     out = tmp_path / "ray_killed"
     killed = []
 
+    def ancestors(pid: int) -> list[int]:
+        chain = []
+        while pid > 1 and len(chain) < 64:
+            try:
+                pid = int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                break
+            chain.append(pid)
+        return chain
+
     def killer():  # SIGKILL the first Ray actor process that starts a Blender worker
         deadline = time.time() + 120
         while time.time() < deadline and not killed:
@@ -107,7 +117,9 @@ def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
                     continue
                 if b"blender_scripts/worker.py" in cmd:
                     parent = int(stat.rsplit(")", 1)[1].split()[1])
-                    if parent != os.getpid():
+                    # only an actor of this test's own Ray (raylet and actors descend from this
+                    # process), never a process of some other run on the machine
+                    if parent != os.getpid() and os.getpid() in ancestors(parent):
                         time.sleep(0.3)
                         try:
                             os.kill(parent, signal.SIGKILL)  # the actor dies with its task

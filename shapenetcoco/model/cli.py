@@ -77,11 +77,22 @@ def command() -> None:
 @click.option("--source", type=click.Choice(["exr", "png"]), default="exr", show_default=True,
               help="Targets from Layers.exr floats or the 8-bit PNGs.")
 @click.option("--limit", type=int, help="At most N training instances.")
+@click.option("--first-views", type=int,
+              help="Train on only the first N views of each instance (default: all; multi: at least --views).")
+@click.option("--init-from", type=click.Path(path_type=Path),
+              help="multi: start from the weights of a single-view run (folder or .pt) of the same --width-mult; "
+                   "this keeps the paper's Table 2 ordering (docs/experiments/table2.md).")
+@click.option("--pe", type=click.Choice(["subtract", "scaled", "none"]), default="subtract", show_default=True,
+              help="multi: the set layer: f - mean over views (paper), f - alpha x mean (alpha learned), or none.")
+@click.option("--pe-at", type=click.Choice(["all", "encoder", "decoder", "bottleneck"]), default="all",
+              show_default=True, help="multi: where the set layers sit (all: after every block, as the paper).")
+@click.option("--running-bn", is_flag=True,
+              help="multi: BatchNorm's running averages at test time instead of each set's own statistics.")
 @click.option("--save-every", type=int, default=1, show_default=True, help="Epochs between checkpoints.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train(data, out, category, mode, views, variable, size, epochs, batch_size, lr, seed, width_mult, loss,
-          source, limit, save_every, device, no_progress):
+          source, limit, first_views, init_from, pe, pe_at, running_bn, save_every, device, no_progress):
     """Train on DATA's train split (validation loss on its val split), resumable."""
     _need_torch("train")
     from .data import list_instances, load_view
@@ -103,7 +114,9 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
     cfg = TrainConfig(data=str(data), out=str(out), category=category, mode=mode, views=views,
                       variable=variable, width_px=wh[0], height_px=wh[1], epochs=epochs, batch_size=batch_size,
                       lr=lr, seed=seed, width=width_mult, loss=loss, source=source, limit=limit, device=device,
-                      progress=not no_progress, save_every=save_every)
+                      progress=not no_progress, save_every=save_every, pool_views=first_views,
+                      init=None if init_from is None else str(init_from), pe=pe, pe_at=pe_at,
+                      set_norm=not running_bn)
     try:
         ckpt = run_train(cfg, echo=click.echo)
     except ConfigError as exc:

@@ -85,15 +85,15 @@ class TrainConfig:
         if not (self.lr > 0) or not (self.width > 0):
             raise ConfigError("--lr and --width-mult must be > 0")
         if self.pe not in nets.PE_KINDS:
-            raise ConfigError(f"pe: must be one of {', '.join(nets.PE_KINDS)}, got {self.pe!r}")
+            raise ConfigError(f"--pe: must be one of {', '.join(nets.PE_KINDS)}, got {self.pe!r}")
         if self.pe_at not in nets.PE_PLACES:
-            raise ConfigError(f"pe_at: must be one of {', '.join(nets.PE_PLACES)}, got {self.pe_at!r}")
+            raise ConfigError(f"--pe-at: must be one of {', '.join(nets.PE_PLACES)}, got {self.pe_at!r}")
         if self.pool_views is not None and self.pool_views < 1:
-            raise ConfigError("pool_views: must be >= 1")
+            raise ConfigError("--first-views: must be >= 1")
         if self.mode == "multi" and self.pool_views is not None and self.pool_views < self.views:
-            raise ConfigError("pool_views: at least --views")
+            raise ConfigError("--first-views: at least --views")
         if self.init is not None and self.mode != "multi":
-            raise ConfigError("init: only for a multi-view run (from a single-view checkpoint)")
+            raise ConfigError("--init-from: only for a multi-view run (--mode multi, from a single-view run)")
 
     @property
     def size(self) -> tuple[int, int]:
@@ -170,9 +170,17 @@ def _config_diff(old: dict, new: dict) -> list[str]:
 
 def init_from_single(model: torch.nn.Module, path: str | Path) -> None:
     """Copy a single-view checkpoint's SegNet weights (and BN statistics) into a multi-view network."""
-    ckpt = load_checkpoint(path)
+    try:
+        ckpt = load_checkpoint(path)
+    except FileNotFoundError:
+        raise ConfigError(f"--init-from: {path}: no checkpoint there (give a run folder holding {CHECKPOINT}, "
+                          "or a .pt file)") from None
+    except Exception as exc:  # torch.load of a file that is no checkpoint: pickle, zip or tensor errors
+        raise ConfigError(f"--init-from: {path} cannot be read as a checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
+        raise ConfigError(f"--init-from: {path} is not a checkpoint of shapenetcoco model train")
     if ckpt["config"]["mode"] != "single" or ckpt["config"]["width"] != model.width:
-        raise ConfigError(f"init: {path} is not a single-view run of width x{model.width}")
+        raise ConfigError(f"--init-from: {path} is not a single-view run of --width-mult {model.width}")
     model.net.load_state_dict(ckpt["model"])
 
 
@@ -221,7 +229,7 @@ def train(cfg: TrainConfig, echo=print) -> dict:
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = build_model(asdict(cfg))
-    if cfg.init is not None:
+    if cfg.init is not None and not (out / CHECKPOINT).exists():  # a resumed run has its own weights
         init_from_single(model, cfg.init)
     model = model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
