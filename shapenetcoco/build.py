@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -127,6 +128,25 @@ def portable_mesh_path(path: Path, partial: Path, item: MeshItem) -> str:
     return os.path.realpath(item.path)
 
 
+def portable_text(text: str, item: MeshItem) -> str:
+    """``text`` (a warning or failure reason to record) with the item's source root, as this
+    machine names it, written as given on the command line (``/data/meshes/a/b.obj`` ->
+    ``meshes/a/b.obj``), as the manifest's ``source`` names it; unchanged for items without
+    ``given``."""
+    if item.given is None or item.path is None:
+        return text
+    root, rel = item.given
+    path = Path(item.path)
+    depth = len(PurePosixPath(rel).parts)
+    if path.as_posix().split("/")[-depth:] != list(PurePosixPath(rel).parts):
+        return text
+    machine = path.parents[depth - 1]
+    for form in sorted({str(machine), os.path.realpath(machine)}, key=len, reverse=True):
+        # the root itself, or followed by a separator: never a longer name that starts the same
+        text = re.sub(re.escape(form) + r"(?=/|[\s'\"(),:;]|$)", lambda _m: root.rstrip("/") or root, text)
+    return text
+
+
 def source_record(item: MeshItem) -> str | dict:
     """The manifest's ``source``: ``{"kind": "meshes", "root", "path", "up", "front"}``
     (``--meshes``), ``{"kind": "shapenet", "root", "path", "version"}`` (``--shapenet``), or
@@ -166,7 +186,7 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), spec.background_for(item.category),
                                             device=spec.device)
     for warning in mesh.warnings:
-        warn(f"warning: {item.key}: {warning}")
+        warn(f"warning: {item.key}: {portable_text(warning, item)}")
     for view_meta in meta:
         for warning in view_meta["warnings"]:
             warn(f"warning: {item.key}: {warning}")
@@ -196,7 +216,7 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
               "model_id": item.model_id, "views": len(job["views"]), "source": source_record(item),
               "nocs": job["nocs"], "faces": mesh.faces, "files": records}
     if mesh.warnings:
-        record["warnings"] = list(mesh.warnings)
+        record["warnings"] = [portable_text(w, item) for w in mesh.warnings]
     timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,
                     "finalize": time.perf_counter() - t3})
     return Built(str(partial), record, timings)

@@ -33,7 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from . import __version__, contract
-from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, source_record
+from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
 from .io import manifest as mf
 from .io.exr import ExrError
 from .render import RenderError
@@ -311,7 +311,7 @@ class Generator:
                                         "space and run the same command again to finish the job")
             return
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
-                  "source": source_of(item), "reason": failure_reason(exc)}
+                  "source": source_of(item), "reason": portable_text(failure_reason(exc), item)}
         if item.id_kind is not None:
             record["id_kind"] = item.id_kind
         with self.lock:

@@ -18,9 +18,11 @@ default given.
     people reading a job; the worker does not read it and it is not checked.
 ``mesh`` (object, required)
     ``path`` (str): absolute path of the prepared OBJ (must be a file). The copy kept in
-    ``OUT/jobs/`` names it portably instead (``build.portable_mesh_path``): below ``sources/``
-    relative to OUT for a mesh the dataset carries, else the input file as the manifest's
-    ``source`` names it (its root as given on the command line, the file below it).
+    ``OUT/jobs/`` names the mesh portably instead (``build.portable_mesh_path``): for a mesh
+    the dataset carries, its OBJ below ``sources/`` (relative to OUT); else the input file the
+    OBJ was prepared from, as read (a PLY or GLB, before ``--up``/``--front``), named as the
+    manifest's ``source`` names it (its root as given on the command line, relative to where
+    the command ran, and the file below it).
 ``nocs`` (object, required): the NOCS frame, ``nocs = (p - centre) / diagonal + 0.5``.
     ``centre`` (3 numbers, mesh units): centre of the mesh's bounding box.
     ``diagonal`` (number > 0, mesh units): length of the bounding box's diagonal.

@@ -238,5 +238,8 @@ def size_mismatch(vertices: np.ndarray, diameter: float, sizes: tuple[float, flo
         ratio = diameter / max(diag, 1e-300)
         declared = f"diameter {diameter:.4g}"
     spans = " x ".join(f"{e:.4g}" for e in extent)
+    if abs(ratio - 1.0) <= SIZE_TOLERANCE:  # the same size, another shape: not a unit
+        return (f"the mesh spans {spans} but {declared_by} declares {declared}: the sides differ (axes "
+                "swapped, or another model than the one listed?)")
     return (f"the mesh spans {spans} but {declared_by} declares {declared} ({ratio:.4g} times the mesh): "
             "the records give the declared units; check the file's units")

@@ -429,6 +429,33 @@ def oriented(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.blender
+def test_recorded_warnings_and_failures_name_the_root_as_given(tmp_path):
+    """A dropped texture's warning and a broken mesh's reason are recorded with the --meshes
+    root as given (relative here), not this machine's absolute path; stderr says the same."""
+    vertices, faces = chair_like()
+    write_obj(tmp_path / "meshes" / "good" / "model.obj", vertices, faces)
+    obj = tmp_path / "meshes" / "good" / "model.obj"
+    obj.write_text("mtllib model.mtl\nusemtl m\n" + obj.read_text())
+    (tmp_path / "elsewhere.png").write_bytes(b"not read")
+    (tmp_path / "meshes" / "good" / "link.png").symlink_to(tmp_path / "elsewhere.png")
+    (tmp_path / "meshes" / "good" / "model.mtl").write_text("newmtl m\nKd 0.5 0.5 0.5\nmap_Kd link.png\n")
+    (tmp_path / "meshes" / "bad.obj").write_text("v 0 0 0\nf 1 2 3\n")
+    (tmp_path / "photos").mkdir()
+    Image.fromarray(np.full((64, 64, 3), 90, np.uint8)).save(tmp_path / "photos" / "p.png")
+    done = cli_in(tmp_path, GEN, "out", "--meshes", "meshes", *TINY, "--distance", "1.5")
+    assert done.returncode == 1, done.stderr  # one instance failed
+    machine = {str(tmp_path / "meshes"), os.path.realpath(tmp_path / "meshes")}
+    record = json.loads((tmp_path / "out" / "manifest.jsonl").read_text())
+    warning, = record["warnings"]
+    assert warning.startswith("texture 'link.png' lies outside the model folder meshes (it resolves to "), warning
+    failure = json.loads((tmp_path / "out" / "failures.jsonl").read_text())
+    assert failure["reason"].startswith("mesh meshes/bad.obj has faces that name missing vertices"), failure
+    for text in (warning, failure["reason"]):
+        assert not any(m + "/" in text or text.endswith(m) or m + " " in text for m in machine), text
+    assert warning in done.stderr and failure["reason"] in done.stderr
+
+
 def nocs_maps(out: Path) -> list[np.ndarray]:
     record = json.loads((out / "manifest.jsonl").read_text().splitlines()[0])
     folder = out / record["split"] / record["synset"] / record["model_id"]

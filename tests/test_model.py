@@ -419,6 +419,12 @@ def test_train_cli_ablation_options(tiny, tmp_path):
         2, str(single), "scaled", "encoder", False)
     name = "encoder.0.0.0.weight"
     assert torch.allclose(ckpt["model"]["net." + name], start["model"][name], rtol=0, atol=1e-20)
+    # resumed after the single-view run is gone: the run has its own weights
+    shutil.move(single, tmp_path / "single_moved")
+    r = invoke("model", "train", tiny, "--out", multi, "--category", "cars", "--mode", "multi", "--views", 2,
+               "--first-views", 2, "--init-from", single, "--pe", "scaled", "--pe-at", "encoder", "--running-bn",
+               "--epochs", 2, "--lr", "1e-30", *SMALL)
+    assert r.exit_code == 0 and "epoch 2/2" in r.output, r.output
     bad = [
         (["--mode", "multi", "--views", 2, "--init-from", tmp_path / "none"], "--init-from: " + str(tmp_path / "none")
          + ": no checkpoint there"),
@@ -426,7 +432,11 @@ def test_train_cli_ablation_options(tiny, tmp_path):
         (["--mode", "multi", "--views", 2, "--init-from", multi], f"--init-from: {multi} is not a single-view run"),
         (["--mode", "multi", "--views", 3, "--first-views", 2], "--first-views: at least --views"),
         (["--first-views", 0], "--first-views: must be >= 1"),
+        (["--pe", "none"], "--pe: only for a multi-view run"),
+        (["--running-bn"], "--running-bn: only for a multi-view run"),
+        (["--mode", "multi", "--views", 2, "--init-from", tmp_path / "junk.pt"], "cannot be read as a checkpoint"),
     ]
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     for args, needle in bad:
         r = invoke("model", "train", tiny, "--out", tmp_path / "x", "--category", "cars", *args, *SMALL)
         assert r.exit_code == 2 and needle in r.output and len(r.output.strip().splitlines()) == 1, r.output
@@ -465,6 +475,13 @@ def test_train_takes_the_category_a_mesh_dataset_was_made_with(tmp_path):
     r = invoke("model", "train", data, "--out", tmp_path / "x", "--category", "boats")
     assert r.exit_code == 2 and "unknown category 'boats'" in r.output
     assert "this dataset's own categories: Coffee Mugs" in r.output
+    # evaluated on data without that category: one line naming it
+    other = tmp_path / "other"
+    (other / "splits").mkdir(parents=True)
+    (other / "splits" / "test.txt").write_text("02958343/x\n")
+    r = invoke("model", "eval", other, tmp_path / "run", "--no-progress")
+    assert r.exit_code == 2 and "the checkpoint's category 'coffee mugs' is not one of" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1, r.output
 
 
 def test_without_torch_one_line_and_exit_2(tmp_path):

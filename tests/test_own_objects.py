@@ -207,6 +207,10 @@ def test_bop_sizes_are_compared_with_the_meshes(tmp_path):
     assert meshprep.size_mismatch(metres.vertices, diagonal / 3 ** 0.5, None, "x") is None
     assert meshprep.size_mismatch(metres.vertices, diagonal / 1.8, None, "x") is not None
     assert meshprep.size_mismatch(metres.vertices, diagonal * 1.05, None, "x") is not None
+    # the same size along other axes: not a unit problem
+    assert meshprep.size_mismatch(metres.vertices, diagonal, (0.08, 0.15, 0.06), "x") == (
+        "the mesh spans 0.15 x 0.08 x 0.06 but x declares 0.08 x 0.15 x 0.06: the sides differ (axes swapped, or "
+        "another model than the one listed?)")
 
 
 @pytest.mark.parametrize("case, needle", [

@@ -4,20 +4,22 @@ camera file or a byte of a job must update ``fixtures/reference_output.json`` on
 its commit. Blender versions render differently, so each bpy version (3.11: 5.0.1, 3.13:
 5.3.x) has its own pinned set.
 
-Floating point differs in its last bits between instruction sets (numpy's and Embree's
-AVX-512 paths against AVX2: a camera angle one ulp off, a ``-0.000000`` for ``0.000000`` in
-an OBJ, a NOCS value one ulp off), so each set holds
+Floating point differs in its last bits between CPUs with other instruction sets (AVX-512
+against AVX2: 18 or 19 of the 84 files differ, camera numbers a few ulps apart, ``-0.000000`` for
+``0.000000`` in an OBJ, maps in their last bits), so each set holds
 
 * ``exact``: sha256 of every file, one entry per CPU instruction set it was made on: on
   such a CPU every file must be equal byte for byte;
 * ``portable``: what must hold on any CPU: JSON numbers and OBJ/MTL tokens equal after
   rounding (9 decimals, then 6 significant digits), the manifest without its files'
-  hashes; every image the same size and channels, with channel means within 0.5 levels
-  (PNG; 2 for the shaded ``Color_00``) or 2e-3 (EXR, with the share of finite values);
-  other files byte for byte. A CPU without an ``exact`` entry is held to this.
+  hashes; every image the same size and channels, with the channel means of each block of
+  a 4 x 4 grid within 2 levels (PNG; 4 for the shaded ``Color_00``) or 1.2 % (EXR, with
+  the share of finite values); other files byte for byte. A CPU without an ``exact`` entry
+  is held to this.
 
 Re-pinning on a CPU adds or replaces its own ``exact`` entry; when that changes its own
-pinned bytes (a deliberate change), the entries of other CPUs are dropped as stale.
+pinned bytes, or a first pin on a CPU does not hold the old portable summary (a deliberate
+change either way), the entries of other CPUs are dropped as stale.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 from importlib import metadata
 from pathlib import Path
 
@@ -42,6 +45,12 @@ RUNS = {
     "coco": ["--categories", "cars,chairs"],
     "plain": ["--variant", "plain", "--categories", "airplanes,chairs"],
 }
+#: portable summaries of images: means over GRID x GRID blocks, within these tolerances (a
+#: pixel of a 16x12 block moves its mean by 1/192 of its value: a few such ulp-made flips
+#: pass, a shift, flip or offset of the object does not)
+GRID = 4
+PNG_TOLERANCE = {False: 2.0, True: 4.0}  # 8-bit levels; True: the shaded, denoised Color_00
+EXR_TOLERANCE = 0.012                      # of max(1, |value|)
 SKIP = {"dataset.json", ".lock"}  # dataset.json records the platform and versions: its config is pinned
 
 
@@ -108,26 +117,31 @@ def portable_summary(rel: str, path: Path) -> dict:
     if suffix == ".png":
         with Image.open(path) as img:
             pixels = np.asarray(img, dtype=np.float64).reshape(img.size[1], img.size[0], -1)
-            return {"png": [img.size[0], img.size[1], img.mode], "mean": pixels.mean(axis=(0, 1)).tolist()}
+            return {"png": [img.size[0], img.size[1], img.mode], "mean": blocks(pixels).tolist()}
     if suffix == ".exr":
         channels = read_channels(path)
         stats = {}
         for name, data in sorted(channels.items()):
             finite = np.isfinite(data)
-            stats[name] = [float(finite.mean()), float(data[finite].mean()) if finite.any() else 0.0]
+            stats[name] = blocks(np.stack([finite, np.where(finite, data, 0.0)], axis=-1)).tolist()
         first = next(iter(channels.values()))
         return {"exr": list(first.shape), "channels": stats}
     return {"sha256": sha256(path)}
+
+
+def blocks(image: np.ndarray, grid: int = GRID) -> np.ndarray:
+    """(grid, grid, C) means of the (H, W, C) ``image`` over a grid x grid partition of it:
+    where things are, not just how much of them (a flip or a shift moves them)."""
+    h, w = image.shape[:2]
+    rows, cols = np.array_split(np.arange(h), grid), np.array_split(np.arange(w), grid)
+    means = np.array([[image[r][:, c].reshape(-1, image.shape[2]).mean(axis=0) for c in cols] for r in rows])
+    return np.vectorize(lambda v: float(f"{v:.5g}"))(means)  # stored short; far finer than the tolerances
 
 
 def portable(out: Path) -> dict:
     files = {rel: portable_summary(rel, path) for rel, path in output_files(out)}
     files["dataset.json#config"] = {"json": text_digest([rounded(config_of(out))])}
     return files
-
-
-def close(a: float, b: float, tol: float) -> bool:
-    return abs(a - b) <= tol * max(1.0, abs(b))
 
 
 def portable_problems(rel: str, have: dict, pinned: dict) -> list[str]:
@@ -137,16 +151,20 @@ def portable_problems(rel: str, have: dict, pinned: dict) -> list[str]:
     if "mean" in pinned:
         if have["png"] != pinned["png"]:
             return [f"{rel}: image {have['png']} != pinned {pinned['png']}"]
-        tol = 2.0 if rel.endswith("Color_00.png") else 0.5
-        if not all(abs(a - b) <= tol for a, b in zip(have["mean"], pinned["mean"])):
-            return [f"{rel}: channel means {have['mean']} != pinned {pinned['mean']} (within {tol} levels)"]
-        return []
+        tol = PNG_TOLERANCE[rel.endswith("Color_00.png")]
+        worst = float(np.abs(np.subtract(have["mean"], pinned["mean"])).max())
+        return [] if worst <= tol else [f"{rel}: a block's channel mean is {worst:.3g} levels off (within {tol})"]
     if "channels" in pinned:
         if have["exr"] != pinned["exr"] or sorted(have["channels"]) != sorted(pinned["channels"]):
             return [f"{rel}: EXR size or channels differ from the pinned ones"]
-        return [f"{rel}: channel {name}: (finite share, mean) {have['channels'][name]} != pinned {stats}"
-                for name, stats in pinned["channels"].items()
-                if not all(close(a, b, 2e-3) for a, b in zip(have["channels"][name], stats))]
+        problems = []
+        for name, stats in pinned["channels"].items():
+            ref = np.asarray(stats)
+            off = np.abs(np.asarray(have["channels"][name]) - ref) / np.maximum(1.0, np.abs(ref))
+            if off.max() > EXR_TOLERANCE:
+                problems.append(f"{rel}: channel {name}: a block's (finite share, mean) is {off.max():.3g} off "
+                                f"(within {EXR_TOLERANCE})")
+        return problems
     return [] if have == pinned else [f"{rel}: {next(iter(have.values()))[:12]} != pinned "
                                       f"{next(iter(pinned.values()))[:12]} ({next(iter(pinned))})"]
 
@@ -160,10 +178,16 @@ def update(fixture: dict, bpy: str, got: dict, summaries: dict) -> None:
     exact = entry.get("exact", [])
     mine = [e for e in exact if e["cpu_isa"] == cpu_isa()]
     if mine and mine[0]["sha256"] != got:
-        exact = []
+        exact = []  # this CPU's bytes changed: a deliberate change, the other CPUs' pins are stale
+    elif not mine and exact and (not entry.get("portable") or compare(entry["portable"], None, got, summaries)):
+        exact = []  # a first pin here that the old summary does not hold: the output itself changed
     others = [e for e in exact if e["cpu_isa"] != cpu_isa()]
     fixture["by_bpy"][bpy] = {"exact": [*others, {"cpu_isa": cpu_isa(), "sha256": got}], "portable": summaries}
-    FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+    text = json.dumps(fixture, indent=1, sort_keys=True)
+    # lists of plain numbers on one line each: a readable diff, a small file
+    text = re.sub(r"\[\s*(-?[0-9][-0-9.eE+]*(?:,\s*-?[0-9][-0-9.eE+]*)*)\s*\]",
+                  lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text)
+    FIXTURE.write_text(text + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +210,9 @@ def compare(portable_pins: dict, exact: dict | None, got: dict, summaries: dict)
                             f"extra {sorted(set(summaries[name]) - set(files))}")
             continue
         if exact is not None:
+            if sorted(exact[name]) != sorted(got[name]):
+                problems.append(f"{name}: the exact pin lists other files than this run made")
+                continue
             problems += [f"{name}/{rel}: sha256 {got[name][rel][:12]} != pinned {expected[:12]}"
                          for rel, expected in exact[name].items() if got[name][rel] != expected]
         else:
@@ -216,9 +243,9 @@ def test_output_matches_pinned_output(outputs):
 
 def test_portable_comparison_can_fail(outputs, tmp_path):
     """The tolerant comparison catches what a real change does (a moved number, 64 changed
-    pixels) and lets one ulp pass; this run's output passes it against its own summaries."""
-    summaries = {name: portable(out) for name, out in outputs.items()}
-    assert compare(summaries, None, {}, summaries) == []
+    pixels, a mirrored image or map) and lets one ulp pass."""
+    from shapenetcoco.io.exr import write_channels
+
     out = outputs["plain"]
     rel, path = next((r, p) for r, p in output_files(out) if r.endswith("_Camera.json"))
     pinned = portable_summary(rel, path)
@@ -232,7 +259,13 @@ def test_portable_comparison_can_fail(outputs, tmp_path):
     rel, path = next((r, p) for r, p in output_files(out) if r.endswith("NOXRayTL_00.png"))
     with Image.open(path) as img:
         pixels = np.asarray(img).copy()
-    pixels[:8, :8] = 0  # 64 pixels black: the mean moves by about 5 levels
-    Image.fromarray(pixels).save(tmp_path / "x_NOXRayTL_00.png")
-    assert portable_problems(rel, portable_summary(rel, tmp_path / "x_NOXRayTL_00.png"),
-                             portable_summary(rel, path))
+    pinned = portable_summary(rel, path)
+    for name, changed in (("black", np.where(np.arange(64)[None, :, None] < 8, 0, pixels)),
+                          ("mirrored", pixels[:, ::-1])):
+        Image.fromarray(np.ascontiguousarray(changed)).save(tmp_path / f"{name}_NOXRayTL_00.png")
+        assert portable_problems(rel, portable_summary(rel, tmp_path / f"{name}_NOXRayTL_00.png"), pinned), name
+    rel, path = next((r, p) for r, p in output_files(out) if r.endswith("Layers.exr"))
+    channels = read_channels(path)
+    write_channels(tmp_path / "mirrored_Layers.exr", {k: np.ascontiguousarray(v[:, ::-1]) for k, v in channels.items()})
+    assert portable_summary(rel, tmp_path / "mirrored_Layers.exr")["exr"] == list(channels["depth_00.Z"].shape)
+    assert portable_problems(rel, portable_summary(rel, tmp_path / "mirrored_Layers.exr"), portable_summary(rel, path))

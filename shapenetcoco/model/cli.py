@@ -81,9 +81,11 @@ def command() -> None:
               help="Train on only the first N views of each instance (default: all; multi: at least --views).")
 @click.option("--init-from", type=click.Path(path_type=Path),
               help="multi: start from the weights of a single-view run (folder or .pt) of the same --width-mult; "
-                   "this keeps the paper's Table 2 ordering (docs/experiments/table2.md).")
+                   "with --pe scaled --alpha-init 0 the paper's Table 2 ordering (docs/experiments/table2.md).")
 @click.option("--pe", type=click.Choice(["subtract", "scaled", "none"]), default="subtract", show_default=True,
               help="multi: the set layer: f - mean over views (paper), f - alpha x mean (alpha learned), or none.")
+@click.option("--alpha-init", type=float, default=1.0, show_default=True,
+              help="multi, --pe scaled: the starting alpha (1: the paper's layer, 0: the single-view network).")
 @click.option("--pe-at", type=click.Choice(["all", "encoder", "decoder", "bottleneck"]), default="all",
               show_default=True, help="multi: where the set layers sit (all: after every block, as the paper).")
 @click.option("--running-bn", is_flag=True,
@@ -92,7 +94,8 @@ def command() -> None:
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train(data, out, category, mode, views, variable, size, epochs, batch_size, lr, seed, width_mult, loss,
-          source, limit, first_views, init_from, pe, pe_at, running_bn, save_every, device, no_progress):
+          source, limit, first_views, init_from, pe, alpha_init, pe_at, running_bn, save_every, device,
+          no_progress):
     """Train on DATA's train split (validation loss on its val split), resumable."""
     _need_torch("train")
     from .data import list_instances, load_view
@@ -115,7 +118,7 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
                       variable=variable, width_px=wh[0], height_px=wh[1], epochs=epochs, batch_size=batch_size,
                       lr=lr, seed=seed, width=width_mult, loss=loss, source=source, limit=limit, device=device,
                       progress=not no_progress, save_every=save_every, pool_views=first_views,
-                      init=None if init_from is None else str(init_from), pe=pe, pe_at=pe_at,
+                      init=None if init_from is None else str(init_from), pe=pe, alpha_init=alpha_init, pe_at=pe_at,
                       set_norm=not running_bn)
     try:
         ckpt = run_train(cfg, echo=click.echo)

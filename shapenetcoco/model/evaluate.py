@@ -134,7 +134,10 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
         ckpt = load_checkpoint(path, dev)
         loaded.append((str(path), ckpt["config"], model_from_checkpoint(ckpt, dev), ckpt["epoch"]))
     category = loaded[0][1]["category"]
-    instances = list_instances(data, split, category)
+    try:
+        instances = list_instances(data, split, category)
+    except ValueError as exc:  # a category of the training data that DATA does not have
+        raise FileNotFoundError(f"the checkpoint's category {category!r} is not one of {data}: {exc}") from None
     if limit is not None:
         instances = instances[:limit]
     if not instances:

@@ -94,6 +94,11 @@ class TrainConfig:
             raise ConfigError("--first-views: at least --views")
         if self.init is not None and self.mode != "multi":
             raise ConfigError("--init-from: only for a multi-view run (--mode multi, from a single-view run)")
+        if self.mode != "multi":
+            defaults = {f.name: f.default for f in fields(TrainConfig)}
+            given = [option for name, option in MULTI_ONLY.items() if getattr(self, name) != defaults[name]]
+            if given:
+                raise ConfigError(f"{given[0]}: only for a multi-view run (--mode multi)")
 
     @property
     def size(self) -> tuple[int, int]:
@@ -148,6 +153,8 @@ def load_checkpoint(path: str | Path, device="cpu") -> dict:
 
 
 NET_OPTIONS = ("set_norm", "pe", "pe_at", "alpha_init")
+#: the multi-view network's options, by the train option that sets them
+MULTI_ONLY = {"pe": "--pe", "alpha_init": "--alpha-init", "pe_at": "--pe-at", "set_norm": "--running-bn"}
 
 
 def build_model(cfg: dict) -> torch.nn.Module:
@@ -177,7 +184,8 @@ def init_from_single(model: torch.nn.Module, path: str | Path) -> None:
                           "or a .pt file)") from None
     except Exception as exc:  # torch.load of a file that is no checkpoint: pickle, zip or tensor errors
         raise ConfigError(f"--init-from: {path} cannot be read as a checkpoint ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
+    if not (isinstance(ckpt, dict) and isinstance(ckpt.get("config"), dict) and "model" in ckpt
+            and {"mode", "width"} <= set(ckpt["config"])):
         raise ConfigError(f"--init-from: {path} is not a checkpoint of shapenetcoco model train")
     if ckpt["config"]["mode"] != "single" or ckpt["config"]["width"] != model.width:
         raise ConfigError(f"--init-from: {path} is not a single-view run of --width-mult {model.width}")
