@@ -177,7 +177,10 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     render = spec.render
     split = spec.split_of[item.key]
     partial = partial_dir(out, item.key)
-    shutil.rmtree(partial, ignore_errors=True)
+    if not (partial.parent / contract.PARTIAL_MARK).is_file():  # only inside the run's own .partial
+        raise RuntimeError(f"{partial.parent} is not the build folder of a running generate (no "
+                           f"{contract.PARTIAL_MARK}); nothing is built or removed there")
+    shutil.rmtree(partial, ignore_errors=True)  # a former try of this instance in this run
     raw, inst, source = partial / "raw", partial / "instance", partial / "source"
     for d in (raw, inst):
         d.mkdir(parents=True)

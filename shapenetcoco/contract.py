@@ -44,6 +44,8 @@ SPLITS_DIR = "splits"
 SOURCES_DIR = "sources"
 JOBS_DIR = "jobs"
 PARTIAL_DIR = ".partial"  # instances being built; never listed
+#: Written into OUT/.partial when a run makes it: the record that lets a later run remove it.
+PARTIAL_MARK = ".shapenetcoco-partial"
 LOGS_DIR = ".logs"
 FOLDERS = (*SPLITS, SPLITS_DIR, SOURCES_DIR, JOBS_DIR, PARTIAL_DIR, LOGS_DIR)
 FILES = (DATASET_JSON, MANIFEST, FAILURES, LOCK)
@@ -307,3 +309,17 @@ def object_coordinates(view: Mapping, hit: str = "first") -> np.ndarray:
     points = (nocs - 0.5) * float(frame["diagonal"]) + np.asarray(frame["centre"], dtype=np.float64)
     points[channel(view["layers"], mask) < 0.5] = np.nan
     return points
+
+
+def foreign_partial(out) -> str | None:
+    """Why ``OUT/.partial`` may not be removed (a link, a file, a folder without
+    :data:`PARTIAL_MARK`: someone else's, or of a version before the mark), or None when it is
+    absent or a run's own."""
+    partial = Path(out) / PARTIAL_DIR
+    if not (partial.exists() or partial.is_symlink()):
+        return None
+    if partial.is_symlink() or not partial.is_dir() or not (partial / PARTIAL_MARK).is_file():
+        return (f"{partial} was not made by this version of shapenetcoco (it holds no {PARTIAL_MARK}); "
+                "if it holds only unfinished instances of an earlier run, delete it, else move it away; "
+                "then run the same command again")
+    return None

@@ -154,6 +154,22 @@ def item_record(item: MeshItem, record: dict) -> dict:
     return record
 
 
+def clear_partial(out: Path) -> None:
+    """Remove ``OUT/.partial``, the build folder a run makes (it holds :data:`contract.PARTIAL_MARK`);
+    any other (:func:`contract.foreign_partial`) is refused, never deleted."""
+    problem = contract.foreign_partial(out)
+    if problem:
+        raise DatasetMismatch(problem)
+    shutil.rmtree(Path(out) / contract.PARTIAL_DIR, ignore_errors=True)
+
+
+def make_partial(out: Path) -> None:
+    """``OUT/.partial`` with its mark, for the builds of this run."""
+    partial = Path(out) / contract.PARTIAL_DIR
+    partial.mkdir()
+    (partial / contract.PARTIAL_MARK).touch()
+
+
 class Generator:
     """The driver of a run: prepares OUT, hands the instances to an executor, installs what
     comes back, and writes the manifest, splits and dataset.json."""
@@ -220,7 +236,8 @@ class Generator:
         lines = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records.values())
         if lines.encode() != manifest.read_bytes():
             mf.write_atomic(manifest, lines)
-        shutil.rmtree(out / contract.PARTIAL_DIR, ignore_errors=True)
+        clear_partial(out)
+        make_partial(out)
         self.sweep_unlisted(records)
         for split in contract.SPLITS:
             for synset in self.synsets:
@@ -386,7 +403,7 @@ class Generator:
             self.summary.interrupted = True
         finally:
             bar.close()
-        shutil.rmtree(self.out / contract.PARTIAL_DIR, ignore_errors=True)
+        clear_partial(self.out)
         try:
             self.write_splits_and_counts()
         except OSError as exc:

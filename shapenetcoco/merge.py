@@ -25,7 +25,7 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
     if not meta_path.is_file():
         raise MergeError(f"{path} is not a dataset (no dataset.json)")
     partial = path / contract.PARTIAL_DIR
-    if partial.exists() and any(partial.iterdir()):
+    if partial.exists() and any(p.name != contract.PARTIAL_MARK for p in partial.iterdir()):
         raise MergeError(f"{path} is unfinished (.partial/ is not empty): finish it with the same generate command")
     failures = path / contract.FAILURES
     if failures.exists() and failures.read_text().strip():

@@ -97,6 +97,9 @@ def check_out(out: Path) -> None:
             raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
     if out.is_dir():
         check_out_is_ours(out)
+        problem = contract.foreign_partial(out)
+        if problem:
+            raise ArgError("OUT", problem)
 
 
 def check_out_is_ours(out: Path) -> None:

@@ -76,7 +76,8 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
     meta, records = read_dataset(out, report)
     check_structure(out, meta, records, report)
     partial = out / contract.PARTIAL_DIR
-    if partial.is_dir() and not partial.is_symlink() and any(partial.iterdir()):
+    if partial.is_dir() and not partial.is_symlink() and any(p.name != contract.PARTIAL_MARK
+                                                             for p in partial.iterdir()):
         report.add(contract.PARTIAL_DIR, "structure", "unfinished instances are being written or were left by a "
                    "killed run (re-run generate to finish)")
     if quick and records:

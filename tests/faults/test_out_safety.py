@@ -168,3 +168,39 @@ def test_mesh_staging_removes_only_a_folder_it_staged(tmp_path):
         with pytest.raises(FileExistsError, match="was not staged by shapenetcoco"):
             meshprep.prepare(item, other, None)
         assert sorted(str(p.relative_to(other)) for p in other.rglob("*")) == before
+
+
+@pytest.mark.parametrize("kind", ["folder", "file", "link"])
+def test_a_partial_folder_of_anyone_else_is_refused_not_deleted(tmp_path, kind):
+    """OUT/.partial is removed only when it holds the mark a run writes into the one it makes;
+    a folder, file or link of anyone else's there (or of a version before the mark) is refused
+    in one line before anything is built, and left as it was."""
+    out = tmp_path / "out"
+    out.mkdir()
+    partial = out / ".partial"
+    if kind == "folder":
+        (partial / "notes").mkdir(parents=True)
+        (partial / "notes" / "thesis.tex").write_text("mine")
+    elif kind == "file":
+        partial.write_text("mine")
+    else:
+        (tmp_path / "elsewhere").mkdir()
+        (tmp_path / "elsewhere" / ".shapenetcoco-partial").write_text("a forged mark behind a link")
+        partial.symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    done = run_cli("generate", out, "--limit", 1, "--categories", "cars", "--views", 1, *SMALL)
+    assert done.returncode == 2, done.stderr
+    needle = "is a file where generate keeps a folder" if kind == "file" else "was not made by this version"
+    assert f"error: OUT: {partial} {needle}" in done.stderr, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+    assert not (out / "manifest.jsonl").exists()
+
+
+def test_a_partial_folder_a_killed_run_left_is_cleared(tmp_path):
+    """The .partial of a killed run (mark and half-built instances) is removed by the next run."""
+    out = tmp_path / "out"
+    (out / ".partial" / "02958343_x" / "raw").mkdir(parents=True)
+    (out / ".partial" / ".shapenetcoco-partial").touch()
+    run_cli("generate", out, "--limit", 1, "--categories", "cars", "--views", 1, *SMALL, check=0)
+    assert not (out / ".partial").exists() and len(instances(out)) == 1
