@@ -95,8 +95,7 @@ class TrainConfig:
         if self.init is not None and self.mode != "multi":
             raise ConfigError("--init-from: only for a multi-view run (--mode multi, from a single-view run)")
         if self.mode != "multi":
-            defaults = {f.name: f.default for f in fields(TrainConfig)}
-            given = [option for name, option in MULTI_ONLY.items() if getattr(self, name) != defaults[name]]
+            given = [option for name, option in MULTI_ONLY.items() if getattr(self, name) != DEFAULTS[name]]
             if given:
                 raise ConfigError(f"{given[0]}: only for a multi-view run (--mode multi)")
 
@@ -152,15 +151,16 @@ def load_checkpoint(path: str | Path, device="cpu") -> dict:
     return torch.load(path, map_location=device, weights_only=False)
 
 
-NET_OPTIONS = ("set_norm", "pe", "pe_at", "alpha_init")
-#: the multi-view network's options, by the train option that sets them
+#: TrainConfig's defaults: what a checkpoint made before a field existed was trained with
+DEFAULTS = {f.name: f.default for f in fields(TrainConfig)}
+#: the multi-view network's options (nets.MultiViewSegNet), by the train option that sets them
 MULTI_ONLY = {"pe": "--pe", "alpha_init": "--alpha-init", "pe_at": "--pe-at", "set_norm": "--running-bn"}
+NET_OPTIONS = tuple(MULTI_ONLY)
 
 
 def build_model(cfg: dict) -> torch.nn.Module:
     """The network of a config (dict; options missing from older checkpoints take their defaults)."""
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
-    return nets.build(cfg["mode"], cfg["width"], **{k: cfg.get(k, defaults[k]) for k in NET_OPTIONS})
+    return nets.build(cfg["mode"], cfg["width"], **{k: cfg.get(k, DEFAULTS[k]) for k in NET_OPTIONS})
 
 
 def model_from_checkpoint(ckpt: dict, device="cpu") -> torch.nn.Module:
@@ -171,8 +171,7 @@ def model_from_checkpoint(ckpt: dict, device="cpu") -> torch.nn.Module:
 
 
 def _config_diff(old: dict, new: dict) -> list[str]:
-    defaults = {f.name: f.default for f in fields(TrainConfig)}
-    return [k for k in new if k not in RESUMABLE and old.get(k, defaults.get(k)) != new[k]]
+    return [k for k in new if k not in RESUMABLE and old.get(k, DEFAULTS.get(k)) != new[k]]
 
 
 def init_from_single(model: torch.nn.Module, path: str | Path) -> None:
