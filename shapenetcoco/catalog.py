@@ -186,16 +186,3 @@ def record_fields(category: Category) -> dict:
     """What a record adds for a category outside manifests/categories.json: ``{"id_kind": ...}``
     (the folder id ``synset`` is a WordNet synset or a slug of the name); nothing for the table's."""
     return {} if category.builtin else {"id_kind": category.id_kind}
-
-
-def preset_names() -> list[str]:
-    return sorted(p.name[:-5] for p in (MANIFESTS / "variants").iterdir() if p.name.endswith(".json"))
-
-
-def load_preset(variant: str) -> dict:
-    """The preset dict of a variant (manifests/variants/<variant>.json), comments dropped."""
-    path = MANIFESTS / "variants" / f"{variant}.json"
-    if variant not in preset_names():
-        raise ValueError(f"unknown variant {variant!r} (known: {', '.join(preset_names())})")
-    data = json.loads(path.read_text())
-    return {k: v for k, v in data.items() if not k.startswith("_")}

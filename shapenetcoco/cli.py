@@ -12,8 +12,9 @@ from pathlib import Path
 
 import click
 
-from . import __version__, catalog, contract, options, splits
-from .options import ArgError
+from . import __version__, catalog, contract, options, presets, splits
+from .errors import ArgError
+from .sources.items import FRONT_AXES, UP_AXES
 from .settings import LIGHTING, QUALITY, QUALITY_HELP
 
 EXIT_USAGE = 2
@@ -54,11 +55,11 @@ def main() -> None:
               help="JSON adding categories: {\"categories\": [{\"name\", \"synset\", \"aliases\", "
                    "\"coco_names\"}]} (synset optional: a slug of the name; coco_names: photos avoided with "
                    "--coco-annotations).")
-@click.option("--up", type=click.Choice(options.UP_AXES), default=None,
+@click.option("--up", type=click.Choice(UP_AXES), default=None,
               help="--meshes, --bop: the files' up axis [default: y, ShapeNet's convention; z for Blender / CAD "
                    "exports]. Each mesh is rotated into ShapeNet's frame (+Y up, front -Z) when prepared, so "
                    "cameras and NOCS treat it like a ShapeNet model.")
-@click.option("--front", type=click.Choice(options.FRONT_AXES), default=None,
+@click.option("--front", type=click.Choice(FRONT_AXES), default=None,
               help="--meshes, --bop: the direction the objects' fronts face in the files [default: -z with --up y "
                    "(ShapeNet v2: cars face -Z), -y with --up z (Blender's front view)]; must be perpendicular "
                    "to --up.")
@@ -66,7 +67,7 @@ def main() -> None:
               help="Comma-separated categories (names or synsets, also of --categories-file) for --shapenet "
                    "and the embedded default.")
 @click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
-@click.option("--variant", type=click.Choice(catalog.preset_names()), default="coco", show_default=True,
+@click.option("--variant", type=click.Choice(presets.preset_names()), default="coco", show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
 @click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
 @click.option("--width", type=int, help="Image width in pixels, 8..16384 (the intrinsics scale with it unless "
@@ -214,11 +215,12 @@ def chamfer(a, b, max_points, seed):
     """2-way Chamfer distance between point sets A and B (.ply, .npy, a view's Layers.exr or
     NOXRayTL PNG, or an instance folder: the union of both layers over its views)."""
     from . import chamfer as ch
+    from . import points
 
     if max_points is not None and max_points < 1:
         fail_usage("chamfer", ArgError("--max-points", f"must be >= 1, got {max_points}"))
     try:
-        pa, pb = ch.points_from(a), ch.points_from(b)
+        pa, pb = points.points_from(a), points.points_from(b)
     except ch.PointsError as exc:
         fail_usage("chamfer", exc)
     pa, pb = ch.prune(pa, max_points, seed), ch.prune(pb, max_points, seed + 1)

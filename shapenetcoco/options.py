@@ -10,13 +10,9 @@ import math
 import os
 from pathlib import Path
 
-from . import catalog, contract
+from . import catalog, contract, presets
+from .errors import ArgError
 from .settings import LIGHTING, QUALITY, RenderSettings, RunSettings
-
-
-class ArgError(Exception):
-    def __init__(self, arg: str, message: str):
-        super().__init__(f"{arg}: {message}")
 
 
 def parse_range(arg: str, text: str | None) -> list[float] | None:
@@ -193,34 +189,6 @@ def check_lighting(lighting: str, background: str) -> None:
                        f"--backgrounds panoramas (this run's backgrounds: {background}); use auto or camera")
 
 
-UP_AXES = ("y", "z")
-FRONT_AXES = ("-z", "+z", "-x", "+x", "-y", "+y")
-DEFAULT_FRONT = {"y": "-z", "z": "-y"}  # ShapeNet v2's frame; Blender's (front view looks along +Y)
-
-
-def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, str] | None:
-    """(up, front) of ``--up``/``--front`` for a ``--meshes`` or ``--bop`` source (defaults: y and
-    ShapeNet v2's -z; with ``--up z``: -y); None for the other sources, in ShapeNet's frame."""
-    if not meshes:
-        for arg, value in (("--up", up), ("--front", front)):
-            if value is not None:
-                raise ArgError(arg, "only for --meshes and --bop (ShapeNet and the embedded default are in "
-                               "ShapeNet's frame already)")
-        return None
-    up = "y" if up is None else str(up).lower().lstrip("+")
-    if up not in UP_AXES:
-        raise ArgError("--up", f"expected {' or '.join(UP_AXES)}, got {up!r}")
-    front = DEFAULT_FRONT[up] if front is None else str(front).lower()
-    if front in ("x", "y", "z"):
-        front = "+" + front
-    if front not in FRONT_AXES:
-        raise ArgError("--front", f"expected one of {', '.join(FRONT_AXES)}, got {front!r}")
-    if front[1] == up:
-        raise ArgError("--front", f"{front} is along --up {up}; the front must be perpendicular to up "
-                       f"(e.g. {DEFAULT_FRONT[up]})")
-    return up, front
-
-
 def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,
                     samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
                     seed: int = 0, half: bool = False, engine: str = "cycles",
@@ -232,12 +200,12 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
     Source, background and split are filled in later (``sources/select.py``); whether
     ``lighting`` suits the background is :func:`check_lighting`'s.
     """
-    if variant not in catalog.preset_names():
-        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(catalog.preset_names())})")
+    if variant not in presets.preset_names():
+        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(presets.preset_names())})")
     if lighting not in LIGHTING:
         raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
     try:
-        preset = catalog.load_preset(variant)
+        preset = presets.load_preset(variant)
     except ValueError as exc:
         raise ArgError("--variant", str(exc)) from None
     config = dict(preset)

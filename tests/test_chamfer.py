@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import instances, run_cli
-from shapenetcoco.chamfer import PointsError, chamfer, chamfer_dense, points_from, prune
+from shapenetcoco.chamfer import PointsError, chamfer, chamfer_dense, prune
+from shapenetcoco.points import points_from
 
 
 def test_hand_computed():

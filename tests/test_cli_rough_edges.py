@@ -25,7 +25,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from conftest import ROOT, cli_error, run_cli
-from shapenetcoco import catalog, cameras, cli, meshprep, options
+from shapenetcoco import catalog, cameras, cli, meshprep, options, presets
+from shapenetcoco.sources.items import FRONT_AXES, UP_AXES, orientation
 from shapenetcoco.io.exr import read_channels
 
 GEN = cli.generate.name
@@ -112,7 +113,7 @@ def test_choices_are_refused_in_one_line(tmp_path, args, line):
 def test_variant_is_a_choice_of_the_presets():
     variant = next(p for p in cli.generate.params if p.name == "variant")
     assert isinstance(variant.type, click.Choice)
-    assert list(variant.type.choices) == catalog.preset_names() == ["coco", "plain"]
+    assert list(variant.type.choices) == presets.preset_names() == ["coco", "plain"]
 
 
 def test_front_and_elevation_values_starting_with_a_minus_are_values(tmp_path, mesh_folder):
@@ -123,7 +124,7 @@ def test_front_and_elevation_values_starting_with_a_minus_are_values(tmp_path, m
 
 
 def test_image_size_keeps_the_aspect_and_the_given_sides():
-    preset = catalog.load_preset("coco")
+    preset = presets.load_preset("coco")
     assert options.image_size(preset, 64, None) == (64, 48)
     assert options.image_size(preset, None, 48) == (64, 48)
     assert options.image_size(preset, 10, None) == (10, 8)  # the smallest width at 4:3
@@ -264,8 +265,8 @@ def test_verify_names_what_out_is(tmp_path):
 # ------------------------------------------------------------------ --up / --front
 
 
-@pytest.mark.parametrize("up", options.UP_AXES)
-@pytest.mark.parametrize("front", options.FRONT_AXES)
+@pytest.mark.parametrize("up", UP_AXES)
+@pytest.mark.parametrize("front", FRONT_AXES)
 def test_frame_rotation_takes_up_to_y_and_front_to_minus_z(up, front):
     if front[1] == up:
         with pytest.raises(ValueError):
@@ -283,10 +284,10 @@ def test_frame_rotation_takes_up_to_y_and_front_to_minus_z(up, front):
 
 
 def test_orientation_defaults():
-    assert options.orientation(None, None, meshes=True) == ("y", "-z")  # ShapeNet v2
-    assert options.orientation("z", None, meshes=True) == ("z", "-y")  # Blender's front view
-    assert options.orientation("z", "+x", meshes=True) == ("z", "+x")
-    assert options.orientation(None, None, meshes=False) is None
+    assert orientation(None, None, meshes=True) == ("y", "-z")  # ShapeNet v2
+    assert orientation("z", None, meshes=True) == ("z", "-y")  # Blender's front view
+    assert orientation("z", "+x", meshes=True) == ("z", "+x")
+    assert orientation(None, None, meshes=False) is None
     assert meshprep.frame_rotation("y", "-z").tolist() == np.eye(3).tolist()
 
 

@@ -238,7 +238,7 @@ def test_shapenet_roots_per_category(tmp_path, real_meshes):
 ])
 def test_shapenet_roots_bad_values(tmp_path, values, categories, needles):
     """Each --shapenet mistake is an ArgError naming --shapenet and the culprit (no Blender)."""
-    from shapenetcoco.options import ArgError
+    from shapenetcoco.errors import ArgError
     from shapenetcoco.sources.select import find_items
 
     trees = {"V1": tmp_path / "v1" / "03001627" / "c1" / "model.obj",
@@ -273,11 +273,11 @@ def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
 
 def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
-    from shapenetcoco import catalog, meshprep, plan
+    from shapenetcoco import meshprep, plan, presets
     from shapenetcoco.settings import RenderSettings
     from shapenetcoco.sources.items import MeshItem
 
-    config = RenderSettings.from_preset(catalog.load_preset("plain"), width=96, height=72, fx=617.1 * 0.15,
+    config = RenderSettings.from_preset(presets.load_preset("plain"), width=96, height=72, fx=617.1 * 0.15,
                                         fy=617.1 * 0.15, cx=47.5 * 0.99, cy=36.0, views=2, samples=4, seed=1)
     item = MeshItem("chairs", "03001627", "chair", path=real_meshes / "children_chair" / "model.obj")
     mesh = meshprep.prepare(item, tmp_path, None)

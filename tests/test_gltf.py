@@ -18,7 +18,7 @@ from scipy import ndimage
 from trimesh.visual.material import PBRMaterial
 
 from conftest import SMALL, instances, run_cli
-from shapenetcoco import catalog, composite, meshprep, plan
+from shapenetcoco import composite, meshprep, plan, presets
 from shapenetcoco.colour import linear_to_srgb
 from shapenetcoco.settings import RenderSettings
 from shapenetcoco.sources.items import MeshItem
@@ -51,7 +51,7 @@ CASES = {
 def test_base_colour_texture_and_factor_render(tmp_path):
     from shapenetcoco.render import WorkerProcess
 
-    config = RenderSettings.from_preset(catalog.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
+    config = RenderSettings.from_preset(presets.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
                                         cx=39.5, cy=29.5, views=1, samples=16, seed=3, elevation=(0.0, 0.0),
                                         azimuth=(0.0, 0.0), distance=(1.6, 1.6), jitter=0.0, lights=(),
                                         world={"color": [1.0, 1.0, 1.0], "strength": 1.0})

@@ -104,7 +104,7 @@ def test_environment_is_checked(tmp_path):
 def test_planned_lighting_agrees_with_the_background(tmp_path):
     """Through plan.build_job: the side of the sphere that is lit faces the panorama's bright disc
     as the view's own background projection places it (camera direction C^T e_x)."""
-    from shapenetcoco import catalog, meshprep, plan
+    from shapenetcoco import meshprep, plan, presets
     from shapenetcoco.sources.backgrounds import BundledPanoramas
     from shapenetcoco.sources.backgrounds.projection import camera_to_panorama
     from shapenetcoco.settings import RenderSettings
@@ -115,7 +115,7 @@ def test_planned_lighting_agrees_with_the_background(tmp_path):
     bright_disc_panorama(panos / "disc.exr")
     mesh_file = tmp_path / "sphere.obj"
     trimesh.creation.icosphere(subdivisions=3, radius=0.5).export(str(mesh_file))
-    config = RenderSettings.from_preset(catalog.load_preset("coco"), width=W, height=H, fx=F, fy=F,
+    config = RenderSettings.from_preset(presets.load_preset("coco"), width=W, height=H, fx=F, fy=F,
                                         cx=(W - 1) / 2, cy=(H - 1) / 2, views=6, samples=16, seed=5,
                                         lighting="environment", background={"kind": "panoramas"})
     item = MeshItem("balls", "n0000000", "sphere", path=mesh_file)

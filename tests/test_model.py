@@ -16,6 +16,7 @@ from click.testing import CliRunner
 
 from conftest import ROOT, run_cli
 from shapenetcoco import chamfer as ch
+from shapenetcoco import points
 from shapenetcoco.cli import main
 from shapenetcoco import dlt
 from shapenetcoco.model import losses, nets
@@ -395,7 +396,7 @@ def test_train_eval_predict_cli(tiny, tmp_path):
         assert [c["image"] for c in cams] == ["view0.png", "view1.png", "view2.png"]
         assert r.output.startswith("3 images, ") and (out / "union.ply").is_file()
         if int(r.output.split(", ")[1].split()[0]) > 0:              # an untrained net may find none
-            pts = ch.points_from(out / "union.ply")
+            pts = points.points_from(out / "union.ply")
             assert pts.shape[1] == 3 and ((pts >= 0) & (pts <= 1)).all()
 
 

@@ -19,7 +19,7 @@ from PIL import Image
 
 from conftest import SMALL, cli_error, instances, run_cli
 from shapenetcoco import catalog, cli, contract
-from shapenetcoco.options import ArgError
+from shapenetcoco.errors import ArgError
 from shapenetcoco.sources.select import find_items, open_backgrounds
 
 GEN = cli.generate.name

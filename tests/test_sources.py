@@ -13,7 +13,7 @@ import pytest
 
 from conftest import SMALL, instances, run_cli
 from shapenetcoco import catalog
-from shapenetcoco.options import ArgError
+from shapenetcoco.errors import ArgError
 from shapenetcoco.sources import meshfolder, shapenet
 from shapenetcoco.sources.items import safe_id
 from shapenetcoco.sources.select import find_items

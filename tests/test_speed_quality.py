@@ -22,7 +22,7 @@ from conftest import planes_mesh
 from shapenetcoco import meshprep, options, plan
 from shapenetcoco.io.exr import read_channels
 from shapenetcoco.jobschema import JobError, check_job
-from shapenetcoco.options import ArgError
+from shapenetcoco.errors import ArgError
 from shapenetcoco.render import WorkerProcess
 from shapenetcoco.settings import QUALITY
 from shapenetcoco.sources.items import MeshItem

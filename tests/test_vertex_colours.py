@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapenetcoco import catalog, composite, meshprep, objcanon, plan
+from shapenetcoco import composite, meshprep, objcanon, plan, presets
 from shapenetcoco.colour import linear_to_srgb, srgb_to_linear
 from shapenetcoco.settings import RenderSettings
 from shapenetcoco.sources.items import MeshItem
@@ -74,7 +74,7 @@ def test_vertex_colours_render_in_rgb_and_peeled_albedo(tmp_path):
     from shapenetcoco.render import WorkerProcess
 
     names = write_formats(tmp_path / "m")
-    config = RenderSettings.from_preset(catalog.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
+    config = RenderSettings.from_preset(presets.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
                                         cx=39.5, cy=29.5, views=1, samples=16, seed=3, elevation=(0.0, 0.0),
                                         azimuth=(0.0, 0.0), distance=(1.6, 1.6), jitter=0.0, lights=(),
                                         world={"color": [1.0, 1.0, 1.0], "strength": 1.0})

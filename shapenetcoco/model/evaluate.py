@@ -39,6 +39,7 @@ import torch
 from .. import chamfer as ch
 from .. import contract
 from .. import dlt
+from ..points import view_points
 from .data import MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, frame, list_instances, load_view
 from .train import load_checkpoint, model_from_checkpoint, pick_device
 
@@ -85,7 +86,7 @@ def readout(pred: np.ndarray, threshold: float = THRESHOLD, loss: str = "mask-l2
 
 
 def gt_points(folder: Path, views: list[int]) -> np.ndarray:
-    return np.concatenate([ch.view_points(frame(folder, v, contract.LAYERS)) for v in views])
+    return np.concatenate([view_points(frame(folder, v, contract.LAYERS)) for v in views])
 
 
 def chamfer_x100(pred: np.ndarray, ref: np.ndarray, max_points: int, seed: int) -> float:

@@ -8,9 +8,38 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..contract import instance_key
+from ..errors import ArgError
 
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]+")
 MAX_ID = 120
+
+
+UP_AXES = ("y", "z")
+FRONT_AXES = ("-z", "+z", "-x", "+x", "-y", "+y")
+DEFAULT_FRONT = {"y": "-z", "z": "-y"}  # ShapeNet v2's frame; Blender's (front view looks along +Y)
+
+
+def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, str] | None:
+    """(up, front) of ``--up``/``--front`` for a ``--meshes`` or ``--bop`` source (defaults: y and
+    ShapeNet v2's -z; with ``--up z``: -y); None for the other sources, in ShapeNet's frame."""
+    if not meshes:
+        for arg, value in (("--up", up), ("--front", front)):
+            if value is not None:
+                raise ArgError(arg, "only for --meshes and --bop (ShapeNet and the embedded default are in "
+                               "ShapeNet's frame already)")
+        return None
+    up = "y" if up is None else str(up).lower().lstrip("+")
+    if up not in UP_AXES:
+        raise ArgError("--up", f"expected {' or '.join(UP_AXES)}, got {up!r}")
+    front = DEFAULT_FRONT[up] if front is None else str(front).lower()
+    if front in ("x", "y", "z"):
+        front = "+" + front
+    if front not in FRONT_AXES:
+        raise ArgError("--front", f"expected one of {', '.join(FRONT_AXES)}, got {front!r}")
+    if front[1] == up:
+        raise ArgError("--front", f"{front} is along --up {up}; the front must be perpendicular to up "
+                       f"(e.g. {DEFAULT_FRONT[up]})")
+    return up, front
 
 
 def safe_id(text: str) -> str:

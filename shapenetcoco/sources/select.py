@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .. import catalog, splits
-from ..options import ArgError, orientation
+from ..errors import ArgError
 from . import meshfolder, shapenet
-from .items import MeshItem
+from .items import MeshItem, orientation
 
 BUILTIN_BACKGROUNDS = ("panoramas", "skimage", "white")
 
@@ -210,7 +210,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
     embedded default.
 
     ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`);
-    ``up``/``front``: the ``--meshes``/``--bop`` axes (``options.orientation``); ``categories_file``:
+    ``up``/``front``: the ``--meshes``/``--bop`` axes (``items.orientation``); ``categories_file``:
     a ``--categories-file`` adding categories. Roots are recorded as given.
     """
     if limit is not None and limit < 1:

@@ -231,7 +231,8 @@ def test_split_file_parser_only_raises_split_error(tmp_path, lines):
 @settings(max_examples=200, deadline=None)
 @given(st.text(max_size=30))
 def test_range_parser_only_raises_arg_error(text):
-    from shapenetcoco.options import ArgError, parse_range
+    from shapenetcoco.errors import ArgError
+    from shapenetcoco.options import parse_range
 
     try:
         lo, hi = parse_range("--distance", text)
