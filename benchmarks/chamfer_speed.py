@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from shapenetcoco.chamfer import chamfer, chamfer_dense  # noqa: E402
+from shapenetcoco.geometry.chamfer import chamfer, chamfer_dense  # noqa: E402
 
 
 def timed(fn, *args):

@@ -16,8 +16,10 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from shapenetcoco import meshprep, options, plan  # noqa: E402
-from shapenetcoco.settings import RenderSettings  # noqa: E402
+from shapenetcoco.meshes import prepare  # noqa: E402
+from shapenetcoco import options  # noqa: E402
+from shapenetcoco.pipeline import plan  # noqa: E402
+from shapenetcoco.pipeline.settings import RenderSettings  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
 
 BEFORE = {"samples": 16, "denoise": "fast", "denoise_quality": "high", "denoise_passes": "albedo_normal",
@@ -61,7 +63,7 @@ def prepared(items, work: Path) -> list:
     out = []
     for item in items:
         src = work / "sources" / item.model_id
-        out.append((item, meshprep.prepare(item, work / "meshes" / item.model_id, src if item.procedural else None)))
+        out.append((item, prepare.prepare(item, work / "meshes" / item.model_id, src if item.procedural else None)))
     return out
 
 

@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shapenetcoco.io.exr import read_channels  # noqa: E402
+from shapenetcoco.dataset.exr import read_channels  # noqa: E402
 
 
 def gpu_kinds() -> dict:

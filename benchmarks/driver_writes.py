@@ -26,8 +26,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from shapenetcoco import composite, meshprep, plan  # noqa: E402
-from shapenetcoco.render import WorkerProcess  # noqa: E402
+from shapenetcoco.pipeline import composite, plan  # noqa: E402
+from shapenetcoco.meshes import prepare  # noqa: E402
+from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
 from shapenetcoco.sources.backgrounds import open_source  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
 import common  # noqa: E402
@@ -47,7 +48,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         item = MeshItem("cars", "02958343", "bench-car", procedural=("cars", 0, 0))
-        mesh = meshprep.prepare(item, tmp, tmp / "src")
+        mesh = prepare.prepare(item, tmp, tmp / "src")
         raw = tmp / "raw"
         job, meta, bgs = plan.build_job(item, mesh, config, str(raw), open_source("panoramas"))
         (tmp / "job.json").write_text(json.dumps(job))

@@ -53,8 +53,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from shapenetcoco import cameras, contract, meshprep, options, plan  # noqa: E402
-from shapenetcoco.settings import RenderSettings  # noqa: E402
+from shapenetcoco.geometry import cameras  # noqa: E402
+from shapenetcoco.dataset import contract  # noqa: E402
+from shapenetcoco.meshes import prepare  # noqa: E402
+from shapenetcoco import options  # noqa: E402
+from shapenetcoco.pipeline import plan  # noqa: E402
+from shapenetcoco.pipeline.settings import RenderSettings  # noqa: E402
 from shapenetcoco.sources import procedural, select  # noqa: E402
 
 CANDIDATES = ("1.4,3.2", "1.4,3.0", "1.4,2.8", "1.4,2.6", "1.4,2.4", "1.4,2.2")
@@ -147,7 +151,7 @@ def instances(limit: int, seed: int, categories: str = CATEGORIES) -> list[tuple
     out = []
     for item in items:
         model = procedural.generate(*item.procedural)
-        centre, diagonal = meshprep.nocs_transform(model.vertices, model.faces)
+        centre, diagonal = prepare.nocs_transform(model.vertices, model.faces)
         out.append((item, np.asarray(model.vertices), np.asarray(model.faces), centre, diagonal))
     return out
 
@@ -272,7 +276,7 @@ def check(out: Path) -> None:
             raise SystemExit(f"{out}: --check needs a run of the embedded default (procedural meshes)")
         category, index, seed = line["source"]["procedural"]
         model = procedural.generate(category, index, seed)
-        centre, diagonal = meshprep.nocs_transform(model.vertices, model.faces)
+        centre, diagonal = prepare.nocs_transform(model.vertices, model.faces)
         key = contract.record_key(line)
         folder = out / contract.instance_rel(line["split"], key)
         for i, view in enumerate(views_of(key, centre, diagonal, settings.replace(views=line["views"]))):

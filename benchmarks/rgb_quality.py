@@ -19,7 +19,7 @@ every core.
 
 ``before`` is the presets' RGB before the speed work (``common.BEFORE``); ``default``,
 ``draft`` and ``high`` are the ``--quality`` levels of ``generate``
-(``shapenetcoco/settings.py``, ``QUALITY``).
+(``shapenetcoco/pipeline/settings.py``, ``QUALITY``).
 """
 
 from __future__ import annotations
@@ -38,11 +38,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-from shapenetcoco import composite  # noqa: E402
-from shapenetcoco.io.exr import read_channels  # noqa: E402
-from shapenetcoco.render import WorkerProcess  # noqa: E402
+from shapenetcoco.pipeline import composite  # noqa: E402
+from shapenetcoco.dataset.exr import read_channels  # noqa: E402
+from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
 from shapenetcoco import options  # noqa: E402
-from shapenetcoco.settings import QUALITY  # noqa: E402
+from shapenetcoco.pipeline.settings import QUALITY  # noqa: E402
 
 B = common.BEFORE
 CROP = dict(B, crop=True)

@@ -67,9 +67,10 @@ import trimesh  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-from shapenetcoco import composite, meshprep  # noqa: E402
-from shapenetcoco.io.exr import read_channels  # noqa: E402
-from shapenetcoco.render import WorkerProcess  # noqa: E402
+from shapenetcoco.pipeline import composite  # noqa: E402
+from shapenetcoco.meshes import prepare  # noqa: E402
+from shapenetcoco.dataset.exr import read_channels  # noqa: E402
+from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
 
 PATHS = ("now", "before", "baseline")
@@ -167,7 +168,7 @@ class RevisionWorker(WorkerProcess):
         self.script = script
 
     def start(self) -> None:
-        from shapenetcoco import render as render_module
+        from shapenetcoco.pipeline import blender as render_module
 
         saved, render_module.WORKER_SCRIPT = render_module.WORKER_SCRIPT, self.script
         try:
@@ -198,8 +199,8 @@ def main() -> None:
         tmp = Path(tmp)
         car = MeshItem("cars", "02958343", "bench-car", procedural=("cars", 0, 0))
         big_item = MeshItem("cars", "02958343", "bench-big", path=big_mesh(tmp / "big.obj", args.subdivisions))
-        cases = [("procedural car", car, meshprep.prepare(car, tmp / "car", tmp / "car_src")),
-                 ("100k-triangle mesh", big_item, meshprep.prepare(big_item, tmp / "big", None))]
+        cases = [("procedural car", car, prepare.prepare(car, tmp / "car", tmp / "car_src")),
+                 ("100k-triangle mesh", big_item, prepare.prepare(big_item, tmp / "big", None))]
         for name, item, mesh in cases:
             work = tmp / item.model_id
             work.mkdir()

@@ -3,7 +3,7 @@ against the worker's two-render peel. Production runs never import this module.
 
 ``blender_scripts/worker.py`` imports it lazily, only for a job whose
 ``render.peel_mode`` is ``"per_layer"`` (the benchmark sets it; see
-``shapenetcoco/jobschema.py``). It runs inside the worker, on the worker's
+``shapenetcoco/pipeline/job.py``). It runs inside the worker, on the worker's
 scene, camera and peel materials, and writes the same ``peel_<view>.exr`` as
 the two-render path, so the benchmark can check that both give the same maps.
 It needs no ``import bpy`` of its own: the worker hands it its Blender objects
@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from shapenetcoco.io.exr import read_channels, write_channels, write_grey_rgb
+from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb
 
 LAST = ("nocs_last.R", "nocs_last.G", "nocs_last.B", "depth_last.X", "albedo_last.R",
         "albedo_last.G", "albedo_last.B")

@@ -7,7 +7,7 @@ pool thread spinning in ``sched_yield`` on other workers' cores. Pinning after
 
 ``blender_scripts/worker.py`` calls ``claim_cores()`` as its first statement
 after the standard library imports; ``SHAPENETCOCO_PIN_CORES`` (set by
-``shapenetcoco/render.py``'s ``WorkerProcess(pin_cores=...)``) says how many.
+``shapenetcoco/pipeline/blender.py``'s ``WorkerProcess(pin_cores=...)``) says how many.
 """
 
 from __future__ import annotations

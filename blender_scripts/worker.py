@@ -8,12 +8,12 @@ For each job path the worker renders every view and answers on the protocol
 stream (the process's original stdout; Blender's own chatter is sent to stderr)
 with one JSON line: ``{"job": path, "ok": true, "timings": {...}}`` or
 ``{"job": path, "ok": false, "error": "..."}``.  An empty line or EOF ends the
-worker.  The job format is documented and checked in ``shapenetcoco/jobschema.py``;
-everything random is decided by the driver (``shapenetcoco/plan.py``), so a job
+worker.  The job format is documented and checked in ``shapenetcoco/pipeline/job.py``;
+everything random is decided by the driver (``shapenetcoco/pipeline/plan.py``), so a job
 file fully determines its outputs.
 
 Outputs, all in the job's ``raw_dir`` (uncompressed EXR, read back by
-``shapenetcoco/composite.py`` and turned into the dataset files; always full size):
+``shapenetcoco/pipeline/composite.py`` and turned into the dataset files; always full size):
 
 - ``rgb_<4-digit view>.exr``: shaded Cycles render, RGBA float, premultiplied linear
   (film transparent), one per view.
@@ -65,7 +65,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 # this folder (pinning, scene_setup, baseline_peel); run from a source checkout, also the
 # checkout, so that the worker uses the shapenetcoco package beside it. Installed, this
 # folder is shapenetcoco/blender_scripts/ and the package is importable as it is (its parent
-# must never go on sys.path: shapenetcoco/io/ would shadow the standard library's io).
+# need not go on sys.path).
 sys.path.insert(0, HERE)
 _CHECKOUT = os.path.dirname(HERE)
 if os.path.isfile(os.path.join(_CHECKOUT, "shapenetcoco", "__init__.py")):
@@ -78,8 +78,8 @@ import bpy  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from shapenetcoco.io.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
-from shapenetcoco.jobschema import JobError, check_job  # noqa: E402,F401
+from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
+from shapenetcoco.pipeline.job import JobError, check_job  # noqa: E402,F401
 from peel import build_peel_material, build_portal_material, make_catcher  # noqa: E402
 from scene_setup import (  # noqa: E402
     reset_scene,

@@ -12,10 +12,12 @@ from pathlib import Path
 
 import click
 
-from . import __version__, catalog, contract, options, presets, splits
+from . import __version__, options
+from .dataset import contract, splits
+from .pipeline import defaults
 from .errors import ArgError
 from .sources.items import FRONT_AXES, UP_AXES
-from .settings import LIGHTING, QUALITY, QUALITY_HELP
+from .pipeline.settings import LIGHTING, QUALITY, QUALITY_HELP
 
 EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
@@ -67,7 +69,7 @@ def main() -> None:
               help="Comma-separated categories (names or synsets, also of --categories-file) for --shapenet "
                    "and the embedded default.")
 @click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
-@click.option("--variant", type=click.Choice(presets.preset_names()), default="coco", show_default=True,
+@click.option("--variant", type=click.Choice(defaults.preset_names()), default="coco", show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
 @click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
 @click.option("--width", type=int, help="Image width in pixels, 8..16384 (the intrinsics scale with it unless "
@@ -130,8 +132,8 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
-    from .executors import make_executor
-    from .generate import DatasetBusy, DatasetMismatch, Generator
+    from .pipeline.executors import make_executor
+    from .pipeline.driver import DatasetBusy, DatasetMismatch, Generator
     from .sources.select import describe_background, select
 
     try:
@@ -214,8 +216,8 @@ def input_roots(source: dict, backgrounds: str | None) -> list[tuple[str, Path]]
 def chamfer(a, b, max_points, seed):
     """2-way Chamfer distance between point sets A and B (.ply, .npy, a view's Layers.exr or
     NOXRayTL PNG, or an instance folder: the union of both layers over its views)."""
-    from . import chamfer as ch
-    from . import points
+    from .geometry import chamfer as ch
+    from .dataset import points
 
     if max_points is not None and max_points < 1:
         fail_usage("chamfer", ArgError("--max-points", f"must be >= 1, got {max_points}"))
@@ -251,7 +253,7 @@ def check_device(device: str) -> int:
     import json
     import subprocess
 
-    from .render import WORKER_SCRIPT
+    from .pipeline.blender import WORKER_SCRIPT
 
     probe = WORKER_SCRIPT.with_name("devices.py")
     out = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True, timeout=120)
@@ -269,7 +271,7 @@ def check_device(device: str) -> int:
 
 # Commands that live in their own modules; each module exposes ``command`` (a click
 # command or group) and keeps heavy imports (torch, ...) inside the command bodies.
-PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.merge", "shapenetcoco.model.cli")
+PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.dataset.merge", "shapenetcoco.model.cli")
 
 
 def _register_plugins() -> None:

@@ -10,9 +10,10 @@ import math
 import os
 from pathlib import Path
 
-from . import catalog, contract, presets
+from .dataset import contract
+from .pipeline import defaults
 from .errors import ArgError
-from .settings import LIGHTING, QUALITY, RenderSettings, RunSettings
+from .pipeline.settings import LIGHTING, QUALITY, RenderSettings, RunSettings
 
 
 def parse_range(arg: str, text: str | None) -> list[float] | None:
@@ -200,12 +201,12 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
     Source, background and split are filled in later (``sources/select.py``); whether
     ``lighting`` suits the background is :func:`check_lighting`'s.
     """
-    if variant not in presets.preset_names():
-        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(presets.preset_names())})")
+    if variant not in defaults.preset_names():
+        raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(defaults.preset_names())})")
     if lighting not in LIGHTING:
         raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
     try:
-        preset = presets.load_preset(variant)
+        preset = defaults.load_preset(variant)
     except ValueError as exc:
         raise ArgError("--variant", str(exc)) from None
     config = dict(preset)
@@ -286,7 +287,7 @@ def run_options(out: Path, timeout: float, memory_limit: int | None, threads: in
 
 def size_run(run: RunSettings, workers: int | None, todo: int, found_gpus: int) -> RunSettings:
     """Workers and threads for ``todo`` instances left (``workers`` None: auto; README "Scale")."""
-    from .executors import auto_workers, usable_cores
+    from .pipeline.executors import auto_workers, usable_cores
 
     gpus = list(run.gpus)
     threads = run.threads or None

@@ -49,7 +49,7 @@ def cli_error(*args) -> str:
 def render_job(job: dict, folder: Path, timeout: float = 300) -> dict:
     """Write ``job`` to ``folder/job.json``, render it in a Blender worker of its own and
     close the worker; returns the worker's timings."""
-    from shapenetcoco.render import WorkerProcess
+    from shapenetcoco.pipeline.blender import WorkerProcess
 
     path = folder / "job.json"
     path.write_text(json.dumps(job))

@@ -78,9 +78,9 @@ def test_no_import_cycle():
 def test_the_walk_sees_imports():
     """The checker itself: it must find edges we know exist (so an empty graph cannot pass)."""
     edges = graph()
-    assert "shapenetcoco.contract" in edges["shapenetcoco.composite"]
-    assert "shapenetcoco.build" in edges["shapenetcoco.executors"]
-    assert "shapenetcoco.dlt" in edges["shapenetcoco.verify.geometry"]
+    assert "shapenetcoco.dataset.contract" in edges["shapenetcoco.pipeline.composite"]
+    assert "shapenetcoco.pipeline.build" in edges["shapenetcoco.pipeline.executors"]
+    assert "shapenetcoco.geometry.dlt" in edges["shapenetcoco.verify.geometry"]
 
 
 def test_only_model_and_cli_import_the_model():

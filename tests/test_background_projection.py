@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from shapenetcoco.cameras import Intrinsics
-from shapenetcoco.colour import LUMA, linear_to_srgb, srgb_to_linear
+from shapenetcoco.geometry.cameras import Intrinsics
+from shapenetcoco.geometry.colour import LUMA, linear_to_srgb, srgb_to_linear
 from shapenetcoco.sources.backgrounds import BundledPanoramas, PhotoFolder
 from shapenetcoco.sources.backgrounds.projection import camera_to_panorama, project_panorama
 from shapenetcoco.sources.backgrounds.resample import resize_box

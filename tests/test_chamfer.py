@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import instances, run_cli
-from shapenetcoco.chamfer import PointsError, chamfer, chamfer_dense, prune
-from shapenetcoco.points import points_from
+from shapenetcoco.geometry.chamfer import PointsError, chamfer, chamfer_dense, prune
+from shapenetcoco.dataset.points import points_from
 
 
 def test_hand_computed():

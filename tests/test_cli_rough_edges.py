@@ -25,9 +25,13 @@ from click.testing import CliRunner
 from PIL import Image
 
 from conftest import ROOT, cli_error, run_cli
-from shapenetcoco import catalog, cameras, cli, meshprep, options, presets
+from shapenetcoco.sources import catalog
+from shapenetcoco.geometry import cameras
+from shapenetcoco import cli, options
+from shapenetcoco.meshes import prepare
+from shapenetcoco.pipeline import defaults
 from shapenetcoco.sources.items import FRONT_AXES, UP_AXES, orientation
-from shapenetcoco.io.exr import read_channels
+from shapenetcoco.dataset.exr import read_channels
 
 GEN = cli.generate.name
 
@@ -113,7 +117,7 @@ def test_choices_are_refused_in_one_line(tmp_path, args, line):
 def test_variant_is_a_choice_of_the_presets():
     variant = next(p for p in cli.generate.params if p.name == "variant")
     assert isinstance(variant.type, click.Choice)
-    assert list(variant.type.choices) == presets.preset_names() == ["coco", "plain"]
+    assert list(variant.type.choices) == defaults.preset_names() == ["coco", "plain"]
 
 
 def test_front_and_elevation_values_starting_with_a_minus_are_values(tmp_path, mesh_folder):
@@ -124,7 +128,7 @@ def test_front_and_elevation_values_starting_with_a_minus_are_values(tmp_path, m
 
 
 def test_image_size_keeps_the_aspect_and_the_given_sides():
-    preset = presets.load_preset("coco")
+    preset = defaults.load_preset("coco")
     assert options.image_size(preset, 64, None) == (64, 48)
     assert options.image_size(preset, None, 48) == (64, 48)
     assert options.image_size(preset, 10, None) == (10, 8)  # the smallest width at 4:3
@@ -270,9 +274,9 @@ def test_verify_names_what_out_is(tmp_path):
 def test_frame_rotation_takes_up_to_y_and_front_to_minus_z(up, front):
     if front[1] == up:
         with pytest.raises(ValueError):
-            meshprep.frame_rotation(up, front)
+            prepare.frame_rotation(up, front)
         return
-    R = meshprep.frame_rotation(up, front)
+    R = prepare.frame_rotation(up, front)
     assert np.allclose(R @ R.T, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
     axis = {"x": 0, "y": 1, "z": 2}
     u, f = np.zeros(3), np.zeros(3)
@@ -280,7 +284,7 @@ def test_frame_rotation_takes_up_to_y_and_front_to_minus_z(up, front):
     f[axis[front[1]]] = -1.0 if front[0] == "-" else 1.0
     assert np.array_equal(R @ u, [0, 1, 0]) and np.array_equal(R @ f, [0, 0, -1])
     points = np.random.default_rng(0).normal(size=(20, 3))
-    assert np.array_equal(meshprep.to_shapenet_frame(points, up, front), points @ R.T)
+    assert np.array_equal(prepare.to_shapenet_frame(points, up, front), points @ R.T)
 
 
 def test_orientation_defaults():
@@ -288,7 +292,7 @@ def test_orientation_defaults():
     assert orientation("z", None, meshes=True) == ("z", "-y")  # Blender's front view
     assert orientation("z", "+x", meshes=True) == ("z", "+x")
     assert orientation(None, None, meshes=False) is None
-    assert meshprep.frame_rotation("y", "-z").tolist() == np.eye(3).tolist()
+    assert prepare.frame_rotation("y", "-z").tolist() == np.eye(3).tolist()
 
 
 # ------------------------------------------------------------------ failures.jsonl
@@ -299,13 +303,13 @@ class FailingExecutor:
 
     def run(self, spec, items, on_result, stop, warn=None):
         for item in items:
-            on_result(item, None, meshprep.MeshError(f"mesh {item.model_id} has no faces"))
+            on_result(item, None, prepare.MeshError(f"mesh {item.model_id} has no faces"))
 
 
 def test_failures_jsonl_is_always_written(tmp_path):
-    from shapenetcoco.generate import Generator, dataset_record, write_index
-    from shapenetcoco.merge import read_shard
-    from shapenetcoco.settings import RunSettings
+    from shapenetcoco.pipeline.driver import Generator, dataset_record, write_index
+    from shapenetcoco.dataset.merge import read_shard
+    from shapenetcoco.pipeline.settings import RunSettings
     from shapenetcoco.sources.select import find_items
 
     out = tmp_path / "out"
@@ -356,7 +360,7 @@ def test_photo_folder_and_annotations_are_recorded_as_given():
 
 
 def test_split_file_and_mesh_paths_are_recorded_as_given(tmp_path, monkeypatch):
-    from shapenetcoco.build import source_record
+    from shapenetcoco.pipeline.build import source_record
     from shapenetcoco.sources.select import assign_splits, find_items
 
     monkeypatch.chdir(tmp_path)
@@ -413,7 +417,7 @@ def oriented(tmp_path_factory) -> Path:
     vertices, faces = chair_like()
     write_obj(root / "meshes_y" / "thing.obj", vertices, faces)
     z_up = np.stack([-vertices[:, 0], vertices[:, 2], vertices[:, 1]], axis=1)  # +Z up, front -Y
-    assert np.array_equal(meshprep.to_shapenet_frame(z_up, "z", "-y"), vertices)
+    assert np.array_equal(prepare.to_shapenet_frame(z_up, "z", "-y"), vertices)
     write_obj(root / "meshes_z" / "thing.obj", z_up, faces)
     (root / "photos").mkdir()
     rng = np.random.default_rng(0)

@@ -12,7 +12,7 @@ from PIL import Image
 
 from conftest import instances
 from raycast import cast_layers
-from shapenetcoco.io.exr import read_channels
+from shapenetcoco.dataset.exr import read_channels
 
 
 def load_view(folder: Path, index: int):
@@ -125,7 +125,7 @@ def test_nocs_of_vertices_and_range(procedural_dataset):
 
 
 def test_pngs_equal_quantised_exr(procedural_dataset):
-    from shapenetcoco.colour import linear_to_srgb
+    from shapenetcoco.geometry.colour import linear_to_srgb
 
     record = instances(procedural_dataset)[0]
     folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
@@ -146,7 +146,7 @@ def test_pngs_equal_quantised_exr(procedural_dataset):
 
 def test_object_coordinates_lie_on_the_mesh_along_the_pixel_rays(procedural_dataset):
     """contract.object_coordinates: NOCS plus the recorded transform is the model-space hit point."""
-    from shapenetcoco import contract
+    from shapenetcoco.dataset import contract
 
     record = instances(procedural_dataset)[0]
     mesh = mesh_of(procedural_dataset, record)

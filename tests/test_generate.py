@@ -20,8 +20,8 @@ from PIL import Image
 from scipy import ndimage
 
 from conftest import ROOT, SMALL, instances, render_job, run_cli
-from shapenetcoco.io.exr import read_channels
-from shapenetcoco.colour import linear_to_srgb
+from shapenetcoco.dataset.exr import read_channels
+from shapenetcoco.geometry.colour import linear_to_srgb
 from shapenetcoco.sources.backgrounds import open_source
 
 CONTRACT = ("Color_00.png", "Color_01.png", "NOXRayTL_00.png", "NOXRayTL_01.png", "Layers.exr",
@@ -77,7 +77,7 @@ def test_color_and_background(procedural_dataset):
 
 
 def test_unity_pose_round_trip(procedural_dataset):
-    from shapenetcoco.cameras import from_unity
+    from shapenetcoco.geometry.cameras import from_unity
 
     record = instances(procedural_dataset)[0]
     folder = procedural_dataset / record["split"] / record["synset"] / record["model_id"]
@@ -273,14 +273,15 @@ def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
 
 def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
-    from shapenetcoco import meshprep, plan, presets
-    from shapenetcoco.settings import RenderSettings
+    from shapenetcoco.meshes import prepare
+    from shapenetcoco.pipeline import plan, defaults
+    from shapenetcoco.pipeline.settings import RenderSettings
     from shapenetcoco.sources.items import MeshItem
 
-    config = RenderSettings.from_preset(presets.load_preset("plain"), width=96, height=72, fx=617.1 * 0.15,
+    config = RenderSettings.from_preset(defaults.load_preset("plain"), width=96, height=72, fx=617.1 * 0.15,
                                         fy=617.1 * 0.15, cx=47.5 * 0.99, cy=36.0, views=2, samples=4, seed=1)
     item = MeshItem("chairs", "03001627", "chair", path=real_meshes / "children_chair" / "model.obj")
-    mesh = meshprep.prepare(item, tmp_path, None)
+    mesh = prepare.prepare(item, tmp_path, None)
     job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"))
     render_job(job, tmp_path)
     for view in range(2):

@@ -18,9 +18,10 @@ from scipy import ndimage
 from trimesh.visual.material import PBRMaterial
 
 from conftest import SMALL, instances, run_cli
-from shapenetcoco import composite, meshprep, plan, presets
-from shapenetcoco.colour import linear_to_srgb
-from shapenetcoco.settings import RenderSettings
+from shapenetcoco.pipeline import composite, plan, defaults
+from shapenetcoco.meshes import prepare
+from shapenetcoco.geometry.colour import linear_to_srgb
+from shapenetcoco.pipeline.settings import RenderSettings
 from shapenetcoco.sources.items import MeshItem
 
 pytestmark = pytest.mark.blender
@@ -49,9 +50,9 @@ CASES = {
 
 
 def test_base_colour_texture_and_factor_render(tmp_path):
-    from shapenetcoco.render import WorkerProcess
+    from shapenetcoco.pipeline.blender import WorkerProcess
 
-    config = RenderSettings.from_preset(presets.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
+    config = RenderSettings.from_preset(defaults.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
                                         cx=39.5, cy=29.5, views=1, samples=16, seed=3, elevation=(0.0, 0.0),
                                         azimuth=(0.0, 0.0), distance=(1.6, 1.6), jitter=0.0, lights=(),
                                         world={"color": [1.0, 1.0, 1.0], "strength": 1.0})
@@ -62,7 +63,7 @@ def test_base_colour_texture_and_factor_render(tmp_path):
             folder.mkdir()
             pbr_sphere(folder / f"{name}.glb", **material)
             item = MeshItem("balls", "n0000000", name, path=folder / f"{name}.glb")
-            mesh = meshprep.prepare(item, folder, None)
+            mesh = prepare.prepare(item, folder, None)
             assert not mesh.warnings, mesh.warnings
             job, _, _ = plan.build_job(item, mesh, config, str(folder / "raw"))
             (folder / "job.json").write_text(json.dumps(job))
@@ -82,7 +83,7 @@ def test_metallic_and_roughness_reach_blender(tmp_path):
     folder.mkdir()
     pbr_sphere(folder / "metal.glb", baseColorFactor=[200, 200, 200, 255], metallicFactor=0.75,
                roughnessFactor=0.25)
-    meshprep.prepare(MeshItem("balls", "n0000000", "metal", path=folder / "metal.glb"), tmp_path, None)
+    prepare.prepare(MeshItem("balls", "n0000000", "metal", path=folder / "metal.glb"), tmp_path, None)
     mtl = (tmp_path / "mesh" / "model.mtl").read_text().split()
     assert mtl[mtl.index("Pm") + 1] == "0.75" and mtl[mtl.index("Pr") + 1] == "0.25"
 

@@ -16,8 +16,8 @@ import pytest
 import trimesh
 
 from conftest import render_job
-from shapenetcoco.io.exr import read_channels
-from shapenetcoco.jobschema import JOB_VERSION, JobError, check_job
+from shapenetcoco.dataset.exr import read_channels
+from shapenetcoco.pipeline.job import JOB_VERSION, JobError, check_job
 
 pytestmark = pytest.mark.blender
 
@@ -104,10 +104,11 @@ def test_environment_is_checked(tmp_path):
 def test_planned_lighting_agrees_with_the_background(tmp_path):
     """Through plan.build_job: the side of the sphere that is lit faces the panorama's bright disc
     as the view's own background projection places it (camera direction C^T e_x)."""
-    from shapenetcoco import meshprep, plan, presets
+    from shapenetcoco.meshes import prepare
+    from shapenetcoco.pipeline import plan, defaults
     from shapenetcoco.sources.backgrounds import BundledPanoramas
     from shapenetcoco.sources.backgrounds.projection import camera_to_panorama
-    from shapenetcoco.settings import RenderSettings
+    from shapenetcoco.pipeline.settings import RenderSettings
     from shapenetcoco.sources.items import MeshItem
 
     panos = tmp_path / "panos"
@@ -115,11 +116,11 @@ def test_planned_lighting_agrees_with_the_background(tmp_path):
     bright_disc_panorama(panos / "disc.exr")
     mesh_file = tmp_path / "sphere.obj"
     trimesh.creation.icosphere(subdivisions=3, radius=0.5).export(str(mesh_file))
-    config = RenderSettings.from_preset(presets.load_preset("coco"), width=W, height=H, fx=F, fy=F,
+    config = RenderSettings.from_preset(defaults.load_preset("coco"), width=W, height=H, fx=F, fy=F,
                                         cx=(W - 1) / 2, cy=(H - 1) / 2, views=6, samples=16, seed=5,
                                         lighting="environment", background={"kind": "panoramas"})
     item = MeshItem("balls", "n0000000", "sphere", path=mesh_file)
-    mesh = meshprep.prepare(item, tmp_path, None)
+    mesh = prepare.prepare(item, tmp_path, None)
     job, meta, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"), BundledPanoramas(panos))
     render_job(job, tmp_path)
     checked = 0

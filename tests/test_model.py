@@ -15,14 +15,24 @@ import torch
 from click.testing import CliRunner
 
 from conftest import ROOT, run_cli
-from shapenetcoco import chamfer as ch
-from shapenetcoco import points
+from shapenetcoco.geometry import chamfer as ch
+from shapenetcoco.dataset import points
 from shapenetcoco.cli import main
-from shapenetcoco import dlt
+from shapenetcoco.geometry import dlt
 from shapenetcoco.model import losses, nets
-from shapenetcoco.model.data import (MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, MultiViewDataset,
-                                     ViewCountBatchSampler, ViewDataset, list_instances, load_view,
-                                     read_camera)
+from shapenetcoco.model.data import (
+    MASK_00,
+    MASK_01,
+    NOCS_00,
+    NOCS_01,
+    PEEL,
+    MultiViewDataset,
+    ViewCountBatchSampler,
+    ViewDataset,
+    list_instances,
+    load_view,
+    read_camera,
+)
 from shapenetcoco.model.train import TrainConfig, make_loader, run_epoch, train
 
 SMALL = ["--size", "32x24", "--width-mult", "0.125", "--no-progress"]

@@ -3,7 +3,7 @@
 The authors' two camera readers are re-implemented here from their documented steps
 (tk3dv ``nocstools/datastructures.py`` ``CameraExtrinsics.deserialize``; xnocs
 ``noxray/eval/NOCSEval.py``'s camera evaluation with tk3dv's Gold Standard DLT and
-``scipy.linalg.rq``), independently of ``shapenetcoco.cameras``, and applied to our
+``scipy.linalg.rq``), independently of ``shapenetcoco.geometry.cameras``, and applied to our
 ``CameraPose.json``: they must give back the camera of ``Camera.json`` in the
 NOCS-centred frame. Also: the pose files hold only what the authors' training loop
 json-dumps, every view's files have the same keys, and the loaders' cache files

@@ -18,7 +18,9 @@ import trimesh
 from PIL import Image
 
 from conftest import SMALL, cli_error, instances, run_cli
-from shapenetcoco import catalog, cli, contract
+from shapenetcoco.sources import catalog
+from shapenetcoco import cli
+from shapenetcoco.dataset import contract
 from shapenetcoco.errors import ArgError
 from shapenetcoco.sources.select import find_items, open_backgrounds
 
@@ -185,30 +187,30 @@ def test_bop_layouts(tmp_path):
 def test_bop_sizes_are_compared_with_the_meshes(tmp_path):
     """A model whose file disagrees with models_info.json (here: stored in metres, listed in
     millimetres) is still made, with a warning naming both sizes; agreeing models get none."""
-    from shapenetcoco import meshprep
+    from shapenetcoco.meshes import prepare
 
     root = bop_tree(tmp_path / "ycbv")
     box = root / "models" / "obj_000002.ply"
     items = find_items(None, None, None, "cars", None, 0, bop_dir=root)[0]
-    assert [meshprep.prepare(i, tmp_path / f"w{n}", None).warnings for n, i in enumerate(items)] == [(), ()]
+    assert [prepare.prepare(i, tmp_path / f"w{n}", None).warnings for n, i in enumerate(items)] == [(), ()]
     metres = trimesh.creation.box(extents=(0.150, 0.080, 0.060))
     write_bop_ply(box, metres, COLOURS[2])
     for n, up in enumerate(("y", "z")):  # compared in the file's axes, whatever --up
         items = find_items(None, None, None, "cars", None, 0, bop_dir=root, up=up)[0]
-        warnings = meshprep.prepare(items[1], tmp_path / f"m{n}", None).warnings
+        warnings = prepare.prepare(items[1], tmp_path / f"m{n}", None).warnings
         assert warnings == (f"the mesh spans 0.15 x 0.08 x 0.06 but {root / 'models' / 'models_info.json'} "
                             "(object 2, mm) declares 150 x 80 x 60 (1000 times the mesh): the records give the "
                             "declared units; check the file's units",), warnings
     # without size_x/y/z the diagonal is held to the diameter: [D, sqrt(3) D]
     diagonal = float(np.linalg.norm((0.150, 0.080, 0.060)))  # 0.1803: a box's diameter
-    assert meshprep.size_mismatch(metres.vertices, 1000 * diagonal, None, "x").startswith(
+    assert prepare.size_mismatch(metres.vertices, 1000 * diagonal, None, "x").startswith(
         "the mesh spans 0.15 x 0.08 x 0.06 but x declares diameter 180.3 (1000 times")
-    assert meshprep.size_mismatch(metres.vertices, diagonal, None, "x") is None
-    assert meshprep.size_mismatch(metres.vertices, diagonal / 3 ** 0.5, None, "x") is None
-    assert meshprep.size_mismatch(metres.vertices, diagonal / 1.8, None, "x") is not None
-    assert meshprep.size_mismatch(metres.vertices, diagonal * 1.05, None, "x") is not None
+    assert prepare.size_mismatch(metres.vertices, diagonal, None, "x") is None
+    assert prepare.size_mismatch(metres.vertices, diagonal / 3 ** 0.5, None, "x") is None
+    assert prepare.size_mismatch(metres.vertices, diagonal / 1.8, None, "x") is not None
+    assert prepare.size_mismatch(metres.vertices, diagonal * 1.05, None, "x") is not None
     # the same size along other axes: not a unit problem
-    assert meshprep.size_mismatch(metres.vertices, diagonal, (0.08, 0.15, 0.06), "x") == (
+    assert prepare.size_mismatch(metres.vertices, diagonal, (0.08, 0.15, 0.06), "x") == (
         "the mesh spans 0.15 x 0.08 x 0.06 but x declares 0.08 x 0.15 x 0.06: the sides differ (axes swapped, or "
         "another model than the one listed?)")
 

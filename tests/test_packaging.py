@@ -31,7 +31,7 @@ def test_wheel_carries_scripts_and_manifests(wheel):
     for needed in ("shapenetcoco/blender_scripts/worker.py", "shapenetcoco/blender_scripts/scene_setup.py",
                    "shapenetcoco/blender_scripts/pinning.py", "shapenetcoco/manifests/categories.json",
                    "shapenetcoco/manifests/variants/coco.json", "shapenetcoco/manifests/variants/plain.json",
-                   "shapenetcoco/py.typed", "shapenetcoco/contract.py"):
+                   "shapenetcoco/py.typed", "shapenetcoco/dataset/contract.py"):
         assert needed in names, f"{needed} is not in {wheel.name}"
     assert not any(n.startswith(("tests/", "benchmarks/", "blender_scripts/", "manifests/")) for n in names)
 

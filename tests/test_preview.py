@@ -23,7 +23,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from shapenetcoco.cli import main
-from shapenetcoco.io.exr import read_channels
+from shapenetcoco.dataset.exr import read_channels
 
 ROOT = Path(__file__).resolve().parent.parent
 W, H = 96, 72
@@ -478,7 +478,7 @@ def test_missing_or_corrupt_file(damage, plain, tmp_path):
     elif damage == "bad_json":
         path.write_text('{"K": [[1, 0')
     else:
-        from shapenetcoco.io.exr import write_channels
+        from shapenetcoco.dataset.exr import write_channels
 
         ch = read_channels(path)
         del ch["hits.Y"]

@@ -36,7 +36,7 @@ import numpy as np
 from PIL import Image
 
 from conftest import run_cli
-from shapenetcoco.io.exr import read_channels
+from shapenetcoco.dataset.exr import read_channels
 
 FIXTURE = Path(__file__).parent / "fixtures" / "reference_output.json"
 COMMON = ["--limit", "1", "--views", "2", "--width", "64", "--height", "48", "--samples", "4",
@@ -244,7 +244,7 @@ def test_output_matches_pinned_output(outputs):
 def test_portable_comparison_can_fail(outputs, tmp_path):
     """The tolerant comparison catches what a real change does (a moved number, 64 changed
     pixels, a mirrored image or map) and lets one ulp pass."""
-    from shapenetcoco.io.exr import write_channels
+    from shapenetcoco.dataset.exr import write_channels
 
     out = outputs["plain"]
     rel, path = next((r, p) for r, p in output_files(out) if r.endswith("_Camera.json"))

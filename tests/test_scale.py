@@ -204,7 +204,7 @@ def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
 
 
 def test_pin_counts_and_auto_workers(monkeypatch):
-    from shapenetcoco import executors
+    from shapenetcoco.pipeline import executors
 
     monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid: {4, 5, 6, 7})
     assert executors.pin_count(4, 1) == 1 and executors.pin_count(2, 2) == 2 and executors.pin_count(1, 1) == 1
@@ -284,7 +284,7 @@ def test_devices_on_a_cpu_only_machine(single, tmp_path):
     run_cli("generate", out, *ARGS, "--device", "auto", check=0)
     timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
     assert {t["device"] for t in timings} == {"cpu"} and len(timings) == 4
-    from shapenetcoco.executors import auto_workers
+    from shapenetcoco.pipeline.executors import auto_workers
 
     assert len({t["pid"] for t in timings}) == auto_workers(4)  # auto: a worker per core, at most per instance
 

@@ -12,7 +12,7 @@ from pathlib import Path, PurePosixPath
 import pytest
 
 from conftest import SMALL, instances, run_cli
-from shapenetcoco import catalog
+from shapenetcoco.sources import catalog
 from shapenetcoco.errors import ArgError
 from shapenetcoco.sources import meshfolder, shapenet
 from shapenetcoco.sources.items import safe_id

@@ -19,12 +19,14 @@ import numpy as np
 import pytest
 
 from conftest import planes_mesh
-from shapenetcoco import meshprep, options, plan
-from shapenetcoco.io.exr import read_channels
-from shapenetcoco.jobschema import JobError, check_job
+from shapenetcoco.meshes import prepare
+from shapenetcoco import options
+from shapenetcoco.pipeline import plan
+from shapenetcoco.dataset.exr import read_channels
+from shapenetcoco.pipeline.job import JobError, check_job
 from shapenetcoco.errors import ArgError
-from shapenetcoco.render import WorkerProcess
-from shapenetcoco.settings import QUALITY
+from shapenetcoco.pipeline.blender import WorkerProcess
+from shapenetcoco.pipeline.settings import QUALITY
 from shapenetcoco.sources.items import MeshItem
 
 W, H = 128, 96
@@ -33,7 +35,7 @@ W, H = 128, 96
 def job_for(tmp_path: Path, item: MeshItem, source, variant="plain", views=3, layers=1, sampling=None, **render):
     config = options.render_settings(variant, views=views, width=W, height=H, layers=layers, seed=2,
                                      **(sampling or {}))
-    mesh = meshprep.prepare(item, tmp_path / "prep", source)
+    mesh = prepare.prepare(item, tmp_path / "prep", source)
     background = None
     if variant == "coco":  # the panorama lights the object
         from shapenetcoco.sources.backgrounds import open_source
@@ -150,7 +152,7 @@ def test_quality_option_states_psnr():
 def test_new_job_keys_are_checked(tmp_path, key, value, message):
     item = MeshItem("cars", "02958343", "keys-car", procedural=("cars", 0, 0))
     config = options.render_settings("plain", views=1, width=W, height=H)
-    mesh = meshprep.prepare(item, tmp_path / "prep", tmp_path / "src")
+    mesh = prepare.prepare(item, tmp_path / "prep", tmp_path / "src")
     job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"), None)
     check_job(job)
     job["render"][key] = value

@@ -14,7 +14,7 @@ import pytest
 from PIL import Image
 
 from conftest import SMALL, run_cli
-from shapenetcoco.io.exr import read_channels, write_channels
+from shapenetcoco.dataset.exr import read_channels, write_channels
 from shapenetcoco.verify import verify
 
 

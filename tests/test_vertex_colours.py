@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapenetcoco import composite, meshprep, objcanon, plan, presets
-from shapenetcoco.colour import linear_to_srgb, srgb_to_linear
-from shapenetcoco.settings import RenderSettings
+from shapenetcoco.pipeline import composite, plan, defaults
+from shapenetcoco.meshes import prepare, canonical
+from shapenetcoco.geometry.colour import linear_to_srgb, srgb_to_linear
+from shapenetcoco.pipeline.settings import RenderSettings
 from shapenetcoco.sources.items import MeshItem
 
 RED, GREEN = np.array([200, 40, 30]), np.array([30, 180, 60])  # 8-bit sRGB
@@ -58,23 +59,23 @@ def write_formats(folder):
 @pytest.mark.parametrize("name", ["sphere.ply", "sphere.obj", "sphere.glb"])
 def test_canonical_obj_keeps_colours(tmp_path, name):
     write_formats(tmp_path / "m")
-    canon, warnings = meshprep.canonical(tmp_path / "m" / name, tmp_path / "m", tmp_path / "out")
+    canon, warnings = prepare.read_canon(tmp_path / "m" / name, tmp_path / "m", tmp_path / "out")
     assert canon.colours is not None and canon.colours.shape == (len(canon.vertices), 3)
     tol = 2.5 / 255 if name == "sphere.glb" else 1e-9  # the GLB went through 8-bit linear values
     reds = np.abs(canon.colours - RED / 255).max(axis=1) < tol
     greens = np.abs(canon.colours - GREEN / 255).max(axis=1) < tol
     assert (reds | greens).all() and reds.any() and greens.any()
     assert (canon.vertices[reds, 0] < 0.05).all() and (canon.vertices[greens, 0] > -0.05).all()
-    again = objcanon.parse_obj(objcanon.write(canon, tmp_path / "again").read_bytes()).canon
+    again = canonical.parse_obj(canonical.write(canon, tmp_path / "again").read_bytes()).canon
     assert np.array_equal(again.colours, canon.colours)
 
 
 @pytest.mark.blender
 def test_vertex_colours_render_in_rgb_and_peeled_albedo(tmp_path):
-    from shapenetcoco.render import WorkerProcess
+    from shapenetcoco.pipeline.blender import WorkerProcess
 
     names = write_formats(tmp_path / "m")
-    config = RenderSettings.from_preset(presets.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
+    config = RenderSettings.from_preset(defaults.load_preset("plain"), width=80, height=60, fx=90.0, fy=90.0,
                                         cx=39.5, cy=29.5, views=1, samples=16, seed=3, elevation=(0.0, 0.0),
                                         azimuth=(0.0, 0.0), distance=(1.6, 1.6), jitter=0.0, lights=(),
                                         world={"color": [1.0, 1.0, 1.0], "strength": 1.0})
@@ -83,7 +84,7 @@ def test_vertex_colours_render_in_rgb_and_peeled_albedo(tmp_path):
         for name in names:
             item = MeshItem("mugs", "03797390", name.replace(".", "_"), path=tmp_path / "m" / name)
             work = tmp_path / name
-            mesh = meshprep.prepare(item, work, None)
+            mesh = prepare.prepare(item, work, None)
             job, _, _ = plan.build_job(item, mesh, config, str(work / "raw"))
             (work / "job.json").write_text(json.dumps(job))
             worker.run(work / "job.json", 300)

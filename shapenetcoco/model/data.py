@@ -27,9 +27,9 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset, Sampler
 
-from .. import contract
-from ..colour import linear_to_srgb
-from ..io.exr import read_channels
+from ..dataset import contract
+from ..geometry.colour import linear_to_srgb
+from ..dataset.exr import read_channels
 
 NOCS_00 = slice(0, 3)
 MASK_00 = 3
@@ -63,7 +63,7 @@ def resolve_synset(category: str | None, root: str | Path | None = None) -> str 
     naming the dataset's categories otherwise."""
     if category is None:
         return None
-    from ..catalog import resolve_category, slug
+    from ..sources.catalog import resolve_category, slug
 
     own = _own_categories(root)
     keys = {category.strip().lower()}
@@ -88,7 +88,7 @@ def _own_categories(root: str | Path | None) -> dict:
     outside manifests/categories.json ({} when there are none or no dataset.json)."""
     if root is None or not (Path(root) / contract.DATASET_JSON).is_file():
         return {}
-    from ..io.jsonfile import read_json
+    from ..dataset.jsonfile import read_json
 
     # a broken dataset.json is a problem of DATA, as a missing split file is (FileNotFoundError)
     meta = read_json(Path(root) / contract.DATASET_JSON, FileNotFoundError)

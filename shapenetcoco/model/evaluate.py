@@ -36,10 +36,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import chamfer as ch
-from .. import contract
-from .. import dlt
-from ..points import view_points
+from ..geometry import chamfer as ch
+from ..dataset import contract
+from ..geometry import dlt
+from ..dataset.points import view_points
 from .data import MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, frame, list_instances, load_view
 from .train import load_checkpoint, model_from_checkpoint, pick_device
 

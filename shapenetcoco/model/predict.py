@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .. import dlt
+from ..geometry import dlt
 from .data import MASK_00, MASK_01, NOCS_00, NOCS_01, PEEL, load_image
 from .evaluate import THRESHOLD, foreground, predict_views, readout
 from .train import load_checkpoint, model_from_checkpoint, pick_device

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from ..catalog import Category
-from ..io.jsonfile import read_json
+from .catalog import Category
+from ..dataset.jsonfile import read_json
 from .items import MeshItem
 
 MODEL_FOLDERS = ("models", "models_eval")  # in the order they are looked for

@@ -7,7 +7,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..contract import instance_key
+from ..dataset.contract import instance_key
 from ..errors import ArgError
 
 SAFE_ID = re.compile(r"[^A-Za-z0-9._-]+")

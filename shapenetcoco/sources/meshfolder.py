@@ -39,8 +39,8 @@ import stat
 import warnings
 from pathlib import Path, PurePath
 
-from .. import contract
-from ..catalog import Category
+from ..dataset import contract
+from .catalog import Category
 from .items import MeshItem, safe_id
 
 MESH_SUFFIXES = {".obj", ".ply", ".glb", ".gltf", ".off", ".stl"}

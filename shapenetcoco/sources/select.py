@@ -11,7 +11,8 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from .. import catalog, splits
+from . import catalog
+from ..dataset import splits
 from ..errors import ArgError
 from . import meshfolder, shapenet
 from .items import MeshItem, orientation

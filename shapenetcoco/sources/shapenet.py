@@ -17,7 +17,7 @@ import stat
 import warnings
 from pathlib import Path
 
-from ..catalog import Category
+from .catalog import Category
 from .items import MeshItem, safe_id
 
 LAYOUTS = {"v2": ("models", "model_normalized.obj"), "v1": ("model.obj",)}

@@ -42,7 +42,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .. import contract
+from ..dataset import contract
 from .instance import check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
 from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import cameras, dlt, geometry
+from ..geometry import cameras, dlt, projection
 from .mesh import InstanceMesh, find_mesh, mesh_candidates, surface_distance  # noqa: F401 (find_mesh: API)
 from .report import Tolerances, record_skip
 
@@ -20,10 +20,10 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
         if not mask.any():
             problem(v["exr"], "geometry", "the object is not in the view (empty mask)")
             continue
-        pixels = geometry.pixel_grid(mask)
+        pixels = projection.pixel_grid(mask)
         for layer in (0, 1):
-            points = geometry.nocs_to_world(v["nocs"][layer][mask], v["centre"], v["diag"])
-            uv, z = geometry.project(points, v["K"], v["w2c"])
+            points = projection.nocs_to_world(v["nocs"][layer][mask], v["centre"], v["diag"])
+            uv, z = projection.project(points, v["K"], v["w2c"])
             err = np.linalg.norm(uv - pixels, axis=1)
             derr = np.abs(z - v["depth"][layer][mask]) / v["diag"]
             p99, mx, dp99 = np.percentile(err, 99), err.max(), np.percentile(derr, 99)
@@ -34,7 +34,7 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
             if dp99 > tol.depth_rel_p99:
                 problem(v["exr"], "geometry", f"layer 0{layer} depth disagrees with the NOCS points seen by "
                         f"the camera of {v['pose']} (p99 {dp99:.3g} diagonals)")
-        points = geometry.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
+        points = projection.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
         reason = dlt_degenerate(points, v["diag"], tol)
         if reason is None:
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
@@ -60,7 +60,7 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
     for v in views:
         if not v["mask"].any():
             continue
-        points = geometry.nocs_to_world(v["nocs"][0][v["mask"]], v["centre"], v["diag"])
+        points = projection.nocs_to_world(v["nocs"][0][v["mask"]], v["centre"], v["diag"])
         pick = rng.choice(len(points), size=min(len(points), 2000), replace=False)
         points = points[pick]
         footprint = v["depth"][0][v["mask"]][pick] / v["K"][0, 0]  # pixel size at the point in view v
@@ -121,7 +121,7 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
     from scipy import ndimage
 
     H, W = other["mask"].shape
-    uv, z = geometry.project(points, other["K"], other["w2c"])
+    uv, z = projection.project(points, other["K"], other["w2c"])
     u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
     finer = z / other["K"][0, 0] <= footprint
     inside = (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1) & (z > 0) & finer
@@ -156,7 +156,7 @@ def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats,
     recorded (``stats["skipped"]``) with where it was looked for."""
     import trimesh
 
-    from ..chamfer import chamfer, prune
+    from ..geometry.chamfer import chamfer, prune
 
     mesh = mesh if mesh is not None else InstanceMesh(out, record, mesh_root)
     loaded = mesh.get()
@@ -179,7 +179,7 @@ def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats,
         points = prune(union, 8000, 0)
         truth = (np.asarray(surface) - centre) / diag + 0.5
         two_way = 100 * chamfer(points, truth)
-        dist = surface_distance(loaded, geometry.nocs_to_world(points, centre, diag)) / diag
+        dist = surface_distance(loaded, projection.nocs_to_world(points, centre, diag)) / diag
     except Exception as exc:
         problem(str(mesh.path), "geometry", f"cannot sample the mesh ({type(exc).__name__}: {exc})")
         return

@@ -16,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import cameras, contract
-from ..colour import linear_to_srgb
-from ..composite import nocs_png, to_uint8
-from ..io import manifest as mf
-from ..io.exr import ExrError, read_channels
+from ..geometry import cameras
+from ..dataset import contract
+from ..geometry.colour import linear_to_srgb
+from ..pipeline.composite import nocs_png, to_uint8
+from ..dataset import manifest as mf
+from ..dataset.exr import ExrError, read_channels
 from .geometry import check_against_mesh, check_geometry
 from .mesh import InstanceMesh, edge_footprint
 from .report import InstanceResult, Problem, Tolerances

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import contract, geometry
-from ..meshprep import SHAPENET_FRAME, to_shapenet_frame
+from ..dataset import contract
+from ..geometry import projection
+from ..meshes.prepare import SHAPENET_FRAME, to_shapenet_frame
 
 # The shaded RGB render's pixel filter (blender_scripts/scene_setup.py, set_shading_quality:
 # ``pixel_filter_type = "BLACKMAN_HARRIS"``, ``filter_width = 1.5``; EEVEE's default film filter
@@ -188,7 +189,7 @@ def edge_footprint(vertices: np.ndarray, edges: np.ndarray, K: np.ndarray, w2c: 
     H, W = shape
     reach = int(np.floor(RGB_FILTER_RADIUS_PX + EDGE_STEP_PX / 2 + 0.5))
     marks = np.zeros((H + 2 * reach, W + 2 * reach), dtype=bool)
-    uv, z = geometry.project(np.asarray(vertices, dtype=np.float64), np.asarray(K, dtype=np.float64), w2c)
+    uv, z = projection.project(np.asarray(vertices, dtype=np.float64), np.asarray(K, dtype=np.float64), w2c)
     front = (z > 0) & np.isfinite(uv).all(axis=1)
     edges = edges[front[edges[:, 0]] & front[edges[:, 1]]]
     lo, hi = np.array([-reach - 1.0, -reach - 1.0]), np.array([W + reach, H + reach], dtype=np.float64)

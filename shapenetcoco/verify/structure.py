@@ -14,7 +14,8 @@ import os
 import stat
 from pathlib import Path
 
-from .. import catalog, contract
+from ..sources import catalog
+from ..dataset import contract
 from .report import Report
 
 UNSAFE = "_verify_unsafe"  # set on a manifest record that names paths outside the dataset

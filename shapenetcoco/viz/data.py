@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import contract
-from ..contract import frame_name
+from ..dataset import contract
+from ..dataset.contract import frame_name
 
 # what a preview draws (peel_01 comes from Color_01.png)
 EXR_CHANNELS = tuple(c for layer in contract.EXR_LAYERS if layer is not contract.EXR_PEEL_01
@@ -107,7 +107,7 @@ def read_png(path: Path) -> np.ndarray:
 
 
 def read_exr(path: Path, channels=EXR_CHANNELS) -> dict[str, np.ndarray]:
-    from ..io.exr import read_channels
+    from ..dataset.exr import read_channels
 
     if not Path(path).exists():
         raise PreviewError(f"{path}: missing file")
@@ -145,7 +145,7 @@ class Instance:
 
 
 def category_of(synset: str) -> str:
-    from .. import catalog
+    from ..sources import catalog
 
     for cat in catalog.categories().values():
         if cat.synset == synset:

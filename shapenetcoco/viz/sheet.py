@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
-from .. import contract
+from ..dataset import contract
 from . import draw as dr
 from .data import Dataset, Instance, PreviewError, coverage, find_instance, frame_name, load_view, read_png
 from .points import VIEWPOINTS, Cloud, completeness, render, view_cloud, voxel_ids

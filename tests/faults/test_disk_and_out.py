@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from shapenetcoco.contract import VIEW_FILES
+from shapenetcoco.dataset.contract import VIEW_FILES
 from conftest import SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 

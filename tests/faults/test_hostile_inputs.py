@@ -96,7 +96,7 @@ def test_hostile_meshes_fail_alone(hostile):
 
 def test_flat_plane_nocs_is_finite(hostile):
     out, _ = hostile
-    from shapenetcoco.io.exr import read_channels
+    from shapenetcoco.dataset.exr import read_channels
 
     record = next(r for r in instances(out) if r["model_id"] == "flat_plane")
     folder = out / record["split"] / record["synset"] / record["model_id"]
@@ -204,7 +204,7 @@ def test_malformed_coco_annotations(tmp_path):
 @settings(max_examples=300, deadline=None)
 @given(st.text(max_size=40))
 def test_fractions_parser_only_raises_split_error(text):
-    from shapenetcoco.splits import SplitError, parse_fractions
+    from shapenetcoco.dataset.splits import SplitError, parse_fractions
 
     try:
         values = parse_fractions(text)
@@ -216,7 +216,7 @@ def test_fractions_parser_only_raises_split_error(text):
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.text(alphabet=st.characters(blacklist_categories=["Cs"]), max_size=30), max_size=8))
 def test_split_file_parser_only_raises_split_error(tmp_path, lines):
-    from shapenetcoco.splits import SPLITS, SplitError, read_split_file
+    from shapenetcoco.dataset.splits import SPLITS, SplitError, read_split_file
 
     path = tmp_path / "s.txt"
     path.write_text("\n".join(lines), encoding="utf-8")
@@ -274,7 +274,7 @@ FIELDS = [["version"], ["mesh", "path"], ["nocs", "diagonal"], ["nocs", "centre"
                                           st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=5),
                                           st.lists(st.floats(-1e3, 1e3), max_size=5)))
 def test_job_validation_only_raises_job_error(tmp_path, field, value):
-    from shapenetcoco.jobschema import JobError, check_job
+    from shapenetcoco.pipeline.job import JobError, check_job
 
     try:
         check_job(mutate(valid_job(tmp_path), field, value))
@@ -296,7 +296,7 @@ def test_job_validation_only_raises_job_error(tmp_path, field, value):
     (["render", "width"], float("nan"), "render.width"), (["render", "samples"], float("inf"), "render.samples"),
 ])
 def test_job_validation_rejects_out_of_range(tmp_path, field, value, needle):
-    from shapenetcoco.jobschema import JobError, check_job
+    from shapenetcoco.pipeline.job import JobError, check_job
 
     job = valid_job(tmp_path)
     check_job(job)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shapenetcoco.contract import VIEW_FILES
+from shapenetcoco.dataset.contract import VIEW_FILES
 from conftest import ROOT, SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 

@@ -22,7 +22,7 @@ import pytest
 import trimesh
 
 from conftest import ROOT, SMALL, instances, run_cli
-from shapenetcoco import meshprep
+from shapenetcoco.meshes import prepare
 from shapenetcoco.sources.items import MeshItem
 
 TINY = ["--limit", "1", "--categories", "cars", "--views", "1", *SMALL]
@@ -139,16 +139,16 @@ def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
 
 
 def test_mesh_staging_removes_only_a_folder_it_staged(tmp_path):
-    """meshprep.prepare stages a mesh into WORK/mesh. A second prepare replaces a folder that
+    """prepare.prepare stages a mesh into WORK/mesh. A second prepare replaces a folder that
     the first one staged (it holds the mark); a folder, file or link of anyone else's in that
     place is refused with a message naming it, and left as it was."""
     obj = tmp_path / "box.obj"
     trimesh.creation.box(extents=(1.0, 0.6, 0.8)).export(obj)
     item = MeshItem("chairs", "03001627", "box", path=obj)
     work = tmp_path / "work"
-    first = meshprep.prepare(item, work, None)
+    first = prepare.prepare(item, work, None)
     (work / "mesh" / "leftover.txt").write_text("from the first prepare's folder")
-    second = meshprep.prepare(item, work, None)
+    second = prepare.prepare(item, work, None)
     assert second.obj_path.read_bytes() == first.obj_path.read_bytes()
     assert not (work / "mesh" / "leftover.txt").exists()
     for kind in ("folder", "file", "link"):
@@ -162,11 +162,11 @@ def test_mesh_staging_removes_only_a_folder_it_staged(tmp_path):
             mesh.write_text("mine")
         else:
             (other / "target").mkdir()
-            ((other / "target") / meshprep.MESH_MARK).write_text("a forged mark behind a link")
+            ((other / "target") / prepare.MESH_MARK).write_text("a forged mark behind a link")
             mesh.symlink_to(other / "target", target_is_directory=True)
         before = sorted(str(p.relative_to(other)) for p in other.rglob("*"))
         with pytest.raises(FileExistsError, match="was not staged by shapenetcoco"):
-            meshprep.prepare(item, other, None)
+            prepare.prepare(item, other, None)
         assert sorted(str(p.relative_to(other)) for p in other.rglob("*")) == before
 
 

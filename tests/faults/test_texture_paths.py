@@ -1,7 +1,7 @@
 """Texture paths cannot reach Blender unchecked: Blender only ever imports the canonical OBJ and
-MTL that meshprep writes (shapenetcoco/objcanon.py), whatever spelling the input uses.
+MTL that meshprep writes (shapenetcoco/meshes/canonical.py), whatever spelling the input uses.
 
-The property test feeds ``meshprep.prepare`` OBJ/MTL spellings on which Blender's importer and
+The property test feeds ``prepare.prepare`` OBJ/MTL spellings on which Blender's importer and
 a Python parser disagree (map options with values, several names on one ``mtllib`` line, no
 ``mtllib`` beside a ``model.mtl``, quotes, tabs, control bytes, absolute paths, ``..``, links
 out of the folder, FIFOs, devices) and reads the result the way Blender's importer does.
@@ -25,18 +25,18 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from conftest import SMALL, instances, run_cli
-from shapenetcoco.colour import linear_to_srgb, srgb_to_linear
-from shapenetcoco.meshprep import MESH_MARK
+from shapenetcoco.geometry.colour import linear_to_srgb, srgb_to_linear
+from shapenetcoco.meshes.prepare import MESH_MARK
 
 CUBE = trimesh.creation.box(extents=(1.0, 0.6, 0.8))
 IMAGE_EXT = r"(png|jpg|tga|bmp|tif|webp|exr|hdr)"
 
 
 def prepare(obj: Path, work: Path, root: Path | None = None):
-    from shapenetcoco import meshprep
+    from shapenetcoco.meshes import prepare
     from shapenetcoco.sources.items import MeshItem
 
-    return meshprep.prepare(MeshItem("chairs", "03001627", "m", path=obj, asset_root=root), work, None)
+    return prepare.prepare(MeshItem("chairs", "03001627", "m", path=obj, asset_root=root), work, None)
 
 
 def cube_obj(path: Path, header: str = "", materials=("m0",)) -> Path:
@@ -222,7 +222,7 @@ def test_blender_only_reads_checked_copies(folder, tmp_path_factory, first, mtls
     ('"q u.png"', "q u.png"), ("-t 1 x.png", ""), ("-foo x.png", "-foo x.png"), ("  x.png  ", "x.png"),
 ])
 def test_map_statements_read_like_blender(rest, name):
-    from shapenetcoco.mtl import split_map
+    from shapenetcoco.meshes.mtl import split_map
 
     assert split_map(rest)[0] == name
 
@@ -273,7 +273,7 @@ def test_several_mtllib_names_and_missing_library(tmp_path):
     ("broken", "does not exist (a broken link)"),
 ])
 def test_mesh_file_must_be_a_regular_file(tmp_path, kind, needle):
-    from shapenetcoco.meshprep import MeshError
+    from shapenetcoco.meshes.prepare import MeshError
 
     path = tmp_path / "bad.obj"
     if kind == "fifo":
@@ -314,20 +314,20 @@ def test_canonical_geometry_equals_the_input(tmp_path):
 def test_fast_and_general_obj_readers_agree():
     """The numpy reader (plain files) and the line-by-line reader give the same mesh, with
     corner formats mixed between faces, CRLF line ends, usemtl and s between faces."""
-    from shapenetcoco import objcanon
+    from shapenetcoco.meshes import canonical
 
     text = (b"mtllib a.mtl\r\nv 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nv 1 1 1\r\nvt 0 0\r\nvt 1 1\r\nvn 0 0 1\r\n"
             b"f 1/1 2/2 3/1\r\nusemtl x y\r\nf 1//1 2//1 4//1\r\ns 1\r\nf 1/1/1 2/2/1 3/1/1 4/1/1\r\n"
             b"usemtl z\r\nf 1 2 3\r\nf 1/9 2/1 3/1\r\n")
     lines = text.split(b"\n")
-    fast, general = objcanon._parse_fast(lines), objcanon._parse_lines(lines)
+    fast, general = canonical._parse_fast(lines), canonical._parse_lines(lines)
     assert fast is not None
     for key in ("vertices", "sizes", "v", "uvs", "normals", "vt", "vn", "material", "smooth"):
         a, b = getattr(fast.canon, key), getattr(general.canon, key)
         assert (a is None and b is None) or np.array_equal(a, b), key
     assert fast.material_names == general.material_names == [b"x y", b"z"]
     assert fast.canon.vt.tolist()[-3:] == [-1, -1, -1]  # vt 9 does not exist: no UVs on that face
-    assert objcanon._parse_fast(b"v 0 0 0\nf 1/1 2/2/2 3\n".split(b"\n")) is None  # mixed in one face
+    assert canonical._parse_fast(b"v 0 0 0\nf 1/1 2/2/2 3\n".split(b"\n")) is None  # mixed in one face
 
 
 # ------------------------------------------------------------------ GLB / GLTF / PLY
@@ -415,7 +415,7 @@ def test_glb_textures_are_checked(tmp_path):
 
 
 def test_gltf_references_outside_are_refused(tmp_path):
-    from shapenetcoco.meshprep import MeshError
+    from shapenetcoco.meshes.prepare import MeshError
 
     model = tmp_path / "model"
     model.mkdir()
@@ -485,7 +485,7 @@ def rendered(tmp_path_factory):
 
 
 def albedo(out: Path, record: dict) -> np.ndarray:
-    from shapenetcoco.io.exr import read_channels
+    from shapenetcoco.dataset.exr import read_channels
 
     folder = out / record["split"] / record["synset"] / record["model_id"]
     ch = read_channels(folder / "frame_00000000_Layers.exr")

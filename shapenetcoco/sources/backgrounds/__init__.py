@@ -60,13 +60,13 @@ Modules
 ``white``, ``factory``
     :class:`White`; :func:`open_source`.
 
-The sRGB transfer functions live in :mod:`shapenetcoco.colour` and are
+The sRGB transfer functions live in :mod:`shapenetcoco.geometry.colour` and are
 re-exported here.
 """
 
 from __future__ import annotations
 
-from ...colour import linear_to_srgb, srgb_to_linear
+from ...geometry.colour import linear_to_srgb, srgb_to_linear
 from .base import (
     JPEG_DRAFT_PIXELS,
     MAX_PIXELS,

@@ -192,7 +192,7 @@ class BackgroundSource(abc.ABC):
         :meth:`load` resolves the same parameters for the size it is given.
 
         ``intrinsics``: the render camera, an object with ``fx fy cx cy``
-        (pixels, e.g. :class:`shapenetcoco.cameras.Intrinsics`) or None.
+        (pixels, e.g. :class:`shapenetcoco.geometry.cameras.Intrinsics`) or None.
         Panoramas are projected through it; other sources ignore it.
         """
         ...

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...colour import SRGB8_TO_LINEAR, srgb_to_linear
+from ...geometry.colour import SRGB8_TO_LINEAR, srgb_to_linear
 from . import base
 from .base import BackgroundError
 

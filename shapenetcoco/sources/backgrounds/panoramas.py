@@ -2,7 +2,7 @@
 CC0 equirectangular panoramas shipped with ``bpy``) and
 :func:`find_bundled_panorama_dir`.  ``bpy`` is located with
 :func:`importlib.util.find_spec`, never imported; EXRs are read with
-:mod:`shapenetcoco.io.exr`.
+:mod:`shapenetcoco.dataset.exr`.
 
 A background is what a pinhole camera (the render's intrinsics) sees of the
 panorama, projected with :func:`.projection.project_panorama` (Blender's
@@ -57,7 +57,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ...colour import LUMA
+from ...geometry.colour import LUMA
 from .base import (
     PANORAMA_DEFAULT_FOV_DEG,
     PANORAMA_EXPOSURE_BAND_DEG,
@@ -117,7 +117,7 @@ def _read_panorama(path: str) -> np.ndarray:
     -> 0.
     """
     try:
-        from ...io.exr import ExrError, read_part_channels
+        from ...dataset.exr import ExrError, read_part_channels
     except ImportError:  # pragma: no cover - dependency
         raise BackgroundError("the OpenEXR python module is needed to read HDR panoramas") from None
     try:

@@ -40,8 +40,8 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import Resolver
 
-from .colour import linear_to_srgb
-from .objcanon import Canon, CanonMaterial
+from ..geometry.colour import linear_to_srgb
+from .canonical import Canon, CanonMaterial
 from .textures import Rejected, TextureStage, read_contained, tint
 
 MAX_MESH_BYTES = 2 << 30

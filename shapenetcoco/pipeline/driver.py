@@ -1,7 +1,7 @@
 """The generate pipeline: plan each instance, render it in a Blender worker, write
 its files into a temporary folder, move it into place, then list it in the manifest.
 
-The unit of work is ``build.build_instance``; executors (``executors.py``) run it
+The unit of work is ``build.build_instance``; executors (``pipeline/executors.py``) run it
 where they like; this driver alone installs results and writes the manifest.
 
 Layout and guarantees (README "Data format", "Failure behaviour"):
@@ -32,13 +32,14 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from . import __version__, contract
+from .. import __version__
+from ..dataset import contract
 from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
-from .io import manifest as mf
-from .io.exr import ExrError
-from .render import RenderError
+from ..dataset import manifest as mf
+from ..dataset.exr import ExrError
+from .blender import RenderError
 from .settings import RenderSettings, RunSettings
-from .sources.items import MeshItem
+from ..sources.items import MeshItem
 
 
 class DatasetMismatch(ValueError):
@@ -348,7 +349,7 @@ class Generator:
     def spec(self, run: RunSettings) -> BuildSpec:
         """What every build of this run needs (picklable; the opened background travels along
         only within this process)."""
-        from .sources.select import describe_background
+        from ..sources.select import describe_background
 
         # the record names a photo folder as given; a build elsewhere reopens it by absolute path
         return BuildSpec(out=str(self.out), render=self.settings, split_of=dict(self.split_of),

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from . import cameras
-from . import contract
-from .colour import linear_to_srgb
-from .io import exr
+from ..geometry import cameras
+from ..dataset import contract
+from ..geometry.colour import linear_to_srgb
+from ..dataset import exr
 
 WHITE = contract.WHITE
 

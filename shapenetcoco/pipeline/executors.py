@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Callable
 
 from .build import Built, BuildSpec, RemoteError, build_instance, failure_reason
-from .render import WorkerProcess
+from .blender import WorkerProcess
 from .settings import RunSettings
-from .sources.items import MeshItem
+from ..sources.items import MeshItem
 
 OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from . import contract
-from .chamfer import PointsError, check_points
+from ..geometry.chamfer import PointsError, check_points
 
 
 def view_points(layers_exr: Path) -> np.ndarray:
     """(n, 3) NOCS points of both layers of one view's Layers.exr (masked pixels)."""
-    from .io.exr import read_channels
+    from .exr import read_channels
 
     ch = read_channels(layers_exr)
     out = []

@@ -15,7 +15,7 @@ Formats Blender reads (:data:`BLENDER_FORMATS`) are used byte for byte; any othe
 Pillow reads (GIF, PPM, PCX, JPEG 2000, ...) is converted to PNG (the first frame of an
 animation). The copy is made first and checked afterwards, so the bytes Blender reads are
 the bytes that were checked. It is named ``tex_NNN.<ext>`` beside the canonical MTL
-(``objcanon.py``). A texture over the budget is dropped, not downscaled: the material keeps
+(``meshes/canonical.py``). A texture over the budget is dropped, not downscaled: the material keeps
 its plain colour and the warning says so.
 """
 
@@ -331,7 +331,7 @@ def tint(stage: TextureStage, name: str, factor) -> str | None:
     import numpy as np
     from PIL import Image
 
-    from .colour import linear_to_srgb, srgb_to_linear
+    from ..geometry.colour import linear_to_srgb, srgb_to_linear
 
     src = stage.out / name
     try:

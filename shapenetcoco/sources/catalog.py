@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable
 
-from .io.jsonfile import read_json
+from ..dataset.jsonfile import read_json
 
 # the repository's manifests/ folder, shipped inside the package (pyproject: package-dir)
 MANIFESTS = resources.files("shapenetcoco.manifests")

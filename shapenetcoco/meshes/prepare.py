@@ -8,12 +8,12 @@ vertices used by faces, in the file's own axes; a ``--meshes`` file with other a
 cameras, NOCS and everything downstream treat it as a ShapeNet model.
 
 Blender never reads a user's mesh, MTL or texture path: every non-procedural input (OBJ,
-PLY, GLB/GLTF, OFF, STL) is parsed here (``objcanon.py``, ``mtl.py``; trimesh for all but
-OBJ: ``meshconvert.py``) and written again into ``work/mesh/`` as ``model.obj`` +
-``model.mtl`` with checked copies of its textures (``textures.py``). The NOCS transform
+PLY, GLB/GLTF, OFF, STL) is parsed here (``meshes/canonical.py``, ``meshes/mtl.py``; trimesh for all but
+OBJ: ``meshes/convert.py``) and written again into ``work/mesh/`` as ``model.obj`` +
+``model.mtl`` with checked copies of its textures (``meshes/textures.py``). The NOCS transform
 comes from the same parsed vertices and faces, so it is the transform of what is rendered.
 The input itself must be a regular file (a symlink to one is followed) of at most
-``meshconvert.MAX_MESH_BYTES``; anything else is a :class:`MeshError` saying what it is.
+``convert.MAX_MESH_BYTES``; anything else is a :class:`MeshError` saying what it is.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import meshconvert, mtl, objcanon
-from .sources.items import MeshItem
+from . import convert, mtl, canonical
+from ..sources.items import MeshItem
 from .textures import Rejected, TextureStage, describe_mode
 
 
@@ -86,7 +86,7 @@ def to_shapenet_frame(points: np.ndarray, up: str, front: str) -> np.ndarray:
 
 def read_mesh_file(path: Path) -> bytes:
     """The bytes of the mesh file ``path``; MeshError unless it is a regular file within the limit."""
-    limit = meshconvert.MAX_MESH_BYTES
+    limit = convert.MAX_MESH_BYTES
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -113,14 +113,14 @@ def read_mesh_file(path: Path) -> bytes:
     return data
 
 
-def canonical(path: Path, root: Path, out: Path) -> tuple[objcanon.Canon, list[str]]:
+def read_canon(path: Path, root: Path, out: Path) -> tuple[canonical.Canon, list[str]]:
     """Parse the mesh file ``path`` into a Canon whose textures are staged into ``out``."""
     data = read_mesh_file(path)
     stage = TextureStage(root, out)
     if path.suffix.lower() == ".obj":
         try:
-            parsed = objcanon.parse_obj(data)
-        except objcanon.ObjParseError as exc:
+            parsed = canonical.parse_obj(data)
+        except canonical.ObjParseError as exc:
             if "missing vertices" in str(exc):
                 raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from None
             raise MeshError(f"cannot read mesh {path}: {exc}") from None
@@ -132,7 +132,7 @@ def canonical(path: Path, root: Path, out: Path) -> tuple[objcanon.Canon, list[s
                        f"line {parsed.first_skipped})")
     else:
         try:
-            canon = meshconvert.load(path, data, stage)
+            canon = convert.load(path, data, stage)
         except Rejected as exc:
             raise MeshError(f"cannot read mesh {path}: {exc}") from None
         except IndexError as exc:
@@ -142,7 +142,7 @@ def canonical(path: Path, root: Path, out: Path) -> tuple[objcanon.Canon, list[s
     return canon, stage.warnings
 
 
-def check(canon: objcanon.Canon, path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+def check(canon: canonical.Canon, path: Path) -> tuple[np.ndarray, np.ndarray, float]:
     """(triangles, centre, diagonal) of a renderable Canon; MeshError naming what is wrong."""
     v = canon.vertices
     if len(canon.sizes) == 0:
@@ -185,11 +185,11 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
 
     Procedural models are written (OBJ+MTL+texture) into ``source_dir``, the
     folder that becomes ``OUT/sources/<synset>/<model_id>/``. Every other mesh is parsed
-    and written as the canonical OBJ + MTL (``objcanon.py``) with its checked textures
+    and written as the canonical OBJ + MTL (``meshes/canonical.py``) with its checked textures
     into ``work/mesh``, which is what the worker imports.
     """
     if item.procedural is not None:
-        from .sources import procedural
+        from ..sources import procedural
 
         category, index, seed = item.procedural
         model = procedural.generate(category, index, seed)
@@ -199,7 +199,7 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices), ())
     path = Path(item.path)
     out = fresh_mesh_folder(work / "mesh")
-    canon, warnings = canonical(path, Path(item.asset_root or path.parent), out)
+    canon, warnings = read_canon(path, Path(item.asset_root or path.parent), out)
     file_vertices = canon.vertices  # in the file's own axes (to_shapenet_frame makes a new array)
     if item.orientation is not None and tuple(item.orientation) != SHAPENET_FRAME:
         canon.vertices = to_shapenet_frame(canon.vertices, *item.orientation)
@@ -209,7 +209,7 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
     if item.declared_size is not None:
         mismatch = size_mismatch(file_vertices[np.unique(tri)], *item.declared_size)
         warnings = [*warnings, *([mismatch] if mismatch else [])]
-    obj = objcanon.write(canon, out)
+    obj = canonical.write(canon, out)
     return PreparedMesh(obj, centre, diagonal, len(tri), len(canon.vertices), tuple(warnings))
 
 

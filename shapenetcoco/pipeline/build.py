@@ -19,11 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Callable
 
-from . import composite, contract, meshprep, plan
-from .io import manifest as mf
-from .render import RenderError, WorkerProcess
+from . import composite, plan
+from ..dataset import contract
+from ..meshes import prepare
+from ..dataset import manifest as mf
+from .blender import RenderError, WorkerProcess
 from .settings import RenderSettings
-from .sources.items import MeshItem
+from ..sources.items import MeshItem
 
 
 class RemoteError(RuntimeError):
@@ -32,7 +34,7 @@ class RemoteError(RuntimeError):
 
 def failure_reason(exc: BaseException) -> str:
     """The one-line reason recorded in failures.jsonl."""
-    known = (meshprep.MeshError, RenderError, composite.EmptyView, RemoteError)
+    known = (prepare.MeshError, RenderError, composite.EmptyView, RemoteError)
     return str(exc) if isinstance(exc, known) else f"{type(exc).__name__}: {exc}"
 
 
@@ -67,7 +69,7 @@ class BuildSpec:
         if self.background is None:
             return None
         if self.opened is None:
-            from .sources.backgrounds import open_source
+            from ..sources.backgrounds import open_source
 
             if "per_category" in self.background:
                 opened = {name: open_source(d) for name, d in self.background["per_category"].items()}
@@ -93,8 +95,8 @@ def partial_dir(out: Path, key: str) -> Path:
 @functools.lru_cache(maxsize=1)
 def _bundled_panorama_dir() -> Path | None:
     """The resolved folder of bpy's bundled panoramas (None without one), looked up once."""
-    from .sources.backgrounds import BackgroundError
-    from .sources.backgrounds.panoramas import find_bundled_panorama_dir
+    from ..sources.backgrounds import BackgroundError
+    from ..sources.backgrounds.panoramas import find_bundled_panorama_dir
 
     try:
         return find_bundled_panorama_dir().resolve()
@@ -105,7 +107,7 @@ def _bundled_panorama_dir() -> Path | None:
 def portable_panorama(path: str) -> str:
     """A lighting panorama's path as stored: a bundled one by package name
     (``bpy:datafiles/studiolights/world/<name>``), any other as it is."""
-    from .sources.backgrounds.panoramas import BUNDLED_NAME
+    from ..sources.backgrounds.panoramas import BUNDLED_NAME
 
     bundled = _bundled_panorama_dir()
     if bundled is None:
@@ -185,7 +187,7 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     for d in (raw, inst):
         d.mkdir(parents=True)
     t0 = time.perf_counter()
-    mesh = meshprep.prepare(item, partial, source if item.procedural is not None else None)
+    mesh = prepare.prepare(item, partial, source if item.procedural is not None else None)
     job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), spec.background_for(item.category),
                                             device=spec.device)
     for warning in mesh.warnings:

@@ -287,7 +287,7 @@ def load_view(folder: str | Path, index: int) -> dict:
     ``{"layers": {channel: (H, W) float32}, "camera": dict}``."""
     import json
 
-    from .io.exr import read_channels
+    from .exr import read_channels
 
     return {"layers": read_channels(frame_path(folder, index, LAYERS)),
             "camera": json.loads(frame_path(folder, index, CAMERA).read_text())}

@@ -26,7 +26,7 @@ import os
 import re
 from pathlib import Path
 
-from .objcanon import VALUES, CanonMaterial, ParsedObj
+from .canonical import VALUES, CanonMaterial, ParsedObj
 from .textures import KEEP, MAX_MTL_BYTES, Rejected, TextureStage, read_contained
 
 MAP_KEYS = {"map_kd": "map_Kd", "map_ks": "map_Ks", "map_ns": "map_Ns", "map_d": "map_d", "refl": "map_refl",

@@ -1,6 +1,6 @@
 """Camera geometry on NOCS maps: back-projection, projection, DLT camera recovery.
 
-Camera recovery from the same correspondences (the DLT) is ``dlt.py``. All functions
+Camera recovery from the same correspondences (the DLT) is ``geometry/dlt.py``. All functions
 take OpenCV cameras (``K`` (3, 3), ``world_to_camera`` (4, 4);
 pixel centres at integer coordinates) and work in the model file's frame.
 """

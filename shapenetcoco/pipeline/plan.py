@@ -2,7 +2,7 @@
 determines its images.
 
 The job is the JSON contract read by ``blender_scripts/worker.py``; its schema, with
-every key and unit, is ``shapenetcoco/jobschema.py``, and a job is checked against it
+every key and unit, is ``shapenetcoco/pipeline/job.py``, and a job is checked against it
 here, when planned, as well as in the worker. Render threads are not part of a job
 (they change speed, not images): the worker takes them from the environment.
 
@@ -18,11 +18,11 @@ import hashlib
 
 import numpy as np
 
-from . import cameras
-from .jobschema import JOB_VERSION, check_job
-from .meshprep import PreparedMesh
+from ..geometry import cameras
+from .job import JOB_VERSION, check_job
+from ..meshes.prepare import PreparedMesh
 from .settings import RenderSettings
-from .sources.items import MeshItem
+from ..sources.items import MeshItem
 
 
 def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
@@ -47,7 +47,7 @@ def environment(background, spec: dict, world_to_camera: np.ndarray) -> dict:
     ``R_w2c @ d`` in the camera, so Blender's world must look the panorama up in direction
     ``C @ R_w2c @ d``: the object is lit by the panorama the camera sees behind it.
     """
-    from .sources.backgrounds.projection import camera_to_panorama
+    from ..sources.backgrounds.projection import camera_to_panorama
 
     rotation = camera_to_panorama(spec["yaw_deg"], spec["pitch_deg"], spec["roll_deg"]) @ world_to_camera[:3, :3]
     return {"path": str(background.root / spec["path"]), "rotation": rotation.tolist(),

@@ -1,7 +1,7 @@
 """The job: the JSON contract between the driver and ``blender_scripts/worker.py``.
 
 Pure Python, standard library only: the worker imports this module before it
-touches a job, the driver (``shapenetcoco/plan.py``) writes jobs of this
+touches a job, the driver (``shapenetcoco/pipeline/plan.py``) writes jobs of this
 schema, and tests check both against it. One job describes one instance (one
 mesh, all its views); everything random is decided by the driver, so a job
 file fully determines the worker's outputs.

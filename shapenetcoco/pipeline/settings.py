@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .cameras import Intrinsics
+from ..geometry.cameras import Intrinsics
 
 Range = tuple[float, float]
 LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs panorama backgrounds

@@ -3,7 +3,7 @@
 Blender's OBJ/MTL importer and any Python parser disagree on many spellings (map options,
 ``mtllib`` lines, a default ``<stem>.mtl``, quotes, ...), so Blender is never handed a
 user's OBJ or MTL. Every mesh is parsed here (OBJ) or by trimesh (PLY, GLB/GLTF, OFF, STL:
-``meshconvert.py``) into a :class:`Canon`, and :func:`write` writes it back as
+``meshes/convert.py``) into a :class:`Canon`, and :func:`write` writes it back as
 
 - ``model.obj``: one ``mtllib model.mtl``, ``v x y z`` (shortest round-trip decimal of the
   float64 read; ``v x y z r g b`` for a mesh with vertex colours, sRGB-encoded in [0, 1],
@@ -15,7 +15,7 @@ user's OBJ or MTL. Every mesh is parsed here (OBJ) or by trimesh (PLY, GLB/GLTF,
   naming texture files that ``textures.TextureStage`` checked and copied beside it.
 
 No name, path or option text of the input reaches these files. The NOCS transform is
-computed from the same :class:`Canon` (``meshprep.py``), so it describes exactly what
+computed from the same :class:`Canon` (``meshes/prepare.py``), so it describes exactly what
 Blender renders.
 """
 

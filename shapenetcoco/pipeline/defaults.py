@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from .catalog import MANIFESTS
+from ..sources.catalog import MANIFESTS
 
 
 def preset_names() -> list[str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 
 from . import contract
-from .io import manifest as mf
+from . import manifest as mf
 
 
 class MergeError(ValueError):
@@ -92,7 +92,7 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
                     if folder.is_dir() and not folder.is_symlink():
                         (out / split / folder.name).mkdir(parents=True, exist_ok=True)
     ordered = [r for _, (_, r) in sorted(records.items())]
-    from .generate import write_index
+    from ..pipeline.driver import write_index
 
     write_index(out, ordered, metas[0])  # shard configs hold no run settings (the shard included)
     return len(ordered)

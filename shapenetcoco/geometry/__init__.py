@@ -1,0 +1,2 @@
+"""Pure geometry on numpy arrays: cameras, projection, DLT, the Chamfer distance, sRGB.
+"""
