@@ -1,12 +1,15 @@
-"""Command line: ``shapenetcoco generate OUT ...``.
+"""Command line: ``shapenetcoco generate OUT ...`` and the other commands.
 
-Bad arguments end with one line on stderr naming the argument and exit code 2,
-before any work starts; a run where an instance failed exits 1.
+A user's mistake (:class:`errors.UserError`: a bad argument, an unreadable input, an OUT
+that is not ours) ends with one line on stderr naming it and exit code 2, before any work
+starts. Any other exception is a bug: its traceback goes to stderr with a line asking for
+a report, and the exit code is 1 (as for a run where an instance failed).
 """
 
 from __future__ import annotations
 
 import sys
+import traceback
 import warnings
 from pathlib import Path
 
@@ -14,13 +17,16 @@ import click
 
 from . import __version__, options
 from .dataset import contract, splits
+from .errors import ArgError, UserError
 from .pipeline import defaults
-from .errors import ArgError
-from .sources.items import FRONT_AXES, UP_AXES
 from .pipeline.settings import LIGHTING, QUALITY, QUALITY_HELP
+from .sources.items import FRONT_AXES, UP_AXES
 
+EXIT_BUG = 1
 EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
+BUG_REPORT = ("shapenetcoco {version}: this is a bug in shapenetcoco, not a mistake in your input; "
+              "please report it with the traceback above and the command you ran")
 
 
 def fail_usage(command: str, exc: Exception) -> None:
@@ -28,7 +34,26 @@ def fail_usage(command: str, exc: Exception) -> None:
     sys.exit(EXIT_USAGE)
 
 
-@click.group()
+class Commands(click.Group):
+    """The command group: a :class:`UserError` out of any command is one line and exit 2;
+    any other exception is a bug: traceback, a line asking for a report, exit 1."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except UserError as exc:
+            name = f"shapenetcoco {ctx.invoked_subcommand}" if ctx.invoked_subcommand else "shapenetcoco"
+            click.echo(f"{name}: error: {exc}", err=True)
+            ctx.exit(EXIT_USAGE)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except Exception:
+            click.echo(traceback.format_exc().rstrip(), err=True)
+            click.echo(BUG_REPORT.format(version=__version__), err=True)
+            ctx.exit(EXIT_BUG)
+
+
+@click.group(cls=Commands)
 @click.version_option(__version__, prog_name="shapenetcoco")
 def main() -> None:
     """Regenerate the ShapeNetCOCO / ShapeNetPlain datasets (NOCS and X-NOCS maps)."""
@@ -133,7 +158,7 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
              device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .pipeline.executors import make_executor
-    from .pipeline.driver import DatasetBusy, DatasetMismatch, Generator
+    from .pipeline.driver import Generator
     from .sources.select import describe_background, select
 
     try:
@@ -169,7 +194,7 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
         done = gen.prepare_out()
         run = options.size_run(run, workers, len([i for i in items if i.key not in done]), found_gpus)
         runner = make_executor(run, Path(out) / contract.LOGS_DIR)
-    except (ArgError, ValueError, DatasetMismatch, DatasetBusy, OSError) as exc:
+    except UserError as exc:
         fail_usage("generate", exc)
     too_near = options.distance_warning(settings, given=distance is not None)
     if too_near:

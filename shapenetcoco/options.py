@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from .dataset import contract
+from .dataset.out import foreign_partial
 from .pipeline import defaults
 from .errors import ArgError
 from .pipeline.settings import LIGHTING, QUALITY, RenderSettings, RunSettings
@@ -94,7 +95,7 @@ def check_out(out: Path) -> None:
             raise ArgError("OUT", f"{out / name} is a folder where generate keeps a file; move it away")
     if out.is_dir():
         check_out_is_ours(out)
-        problem = contract.foreign_partial(out)
+        problem = foreign_partial(out)
         if problem:
             raise ArgError("OUT", problem)
 

@@ -307,7 +307,8 @@ class FailingExecutor:
 
 
 def test_failures_jsonl_is_always_written(tmp_path):
-    from shapenetcoco.pipeline.driver import Generator, dataset_record, write_index
+    from shapenetcoco.dataset.out import write_index
+    from shapenetcoco.pipeline.driver import Generator, dataset_record
     from shapenetcoco.dataset.merge import read_shard
     from shapenetcoco.pipeline.settings import RunSettings
     from shapenetcoco.sources.select import find_items

@@ -27,6 +27,7 @@ from pathlib import Path, PurePosixPath
 from typing import Mapping
 
 import numpy as np
+from ..errors import UserError
 
 FORMAT = "shapenetcoco-v2"
 # v1 wrote our camera record into CameraPose.json, and position/rotation in another frame;
@@ -230,7 +231,7 @@ def channel(channels: Mapping[str, np.ndarray], layer: ExrLayer) -> np.ndarray:
     return channels[name]
 
 
-class UnsafePath(ValueError):
+class UnsafePath(UserError, ValueError):
     """A path read from a file (a manifest key, a job, a split list) that is not a plain
     relative path inside its root."""
 
@@ -309,17 +310,3 @@ def object_coordinates(view: Mapping, hit: str = "first") -> np.ndarray:
     points = (nocs - 0.5) * float(frame["diagonal"]) + np.asarray(frame["centre"], dtype=np.float64)
     points[channel(view["layers"], mask) < 0.5] = np.nan
     return points
-
-
-def foreign_partial(out) -> str | None:
-    """Why ``OUT/.partial`` may not be removed (a link, a file, a folder without
-    :data:`PARTIAL_MARK`: someone else's, or of a version before the mark), or None when it is
-    absent or a run's own."""
-    partial = Path(out) / PARTIAL_DIR
-    if not (partial.exists() or partial.is_symlink()):
-        return None
-    if partial.is_symlink() or not partial.is_dir() or not (partial / PARTIAL_MARK).is_file():
-        return (f"{partial} was not made by this version of shapenetcoco (it holds no {PARTIAL_MARK}); "
-                "if it holds only unfinished instances of an earlier run, delete it, else move it away; "
-                "then run the same command again")
-    return None

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import OpenEXR
+from ..errors import UserError
 
 COMPRESSION = {
     "zip": OpenEXR.ZIP_COMPRESSION,
@@ -22,7 +23,7 @@ COMPRESSION = {
 }
 
 
-class ExrError(ValueError):
+class ExrError(UserError, ValueError):
     """An EXR file that cannot be read or lacks a channel."""
 
 

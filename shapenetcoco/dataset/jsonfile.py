@@ -5,8 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..errors import UserError
 
-def read_json(path: str | Path, error: type[Exception] = ValueError):
+
+class JsonFileError(UserError, ValueError):
+    """A JSON file that cannot be read: the message names the file and what is wrong."""
+
+
+def read_json(path: str | Path, error: type[Exception] = JsonFileError):
     """The parsed contents of the UTF-8 JSON file ``path``. Raises ``error`` naming the file
     and what is wrong: unreadable (with the OS's reason), not UTF-8, or not valid JSON (line
     and column)."""

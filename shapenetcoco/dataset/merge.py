@@ -12,11 +12,13 @@ from pathlib import Path
 
 import click
 
+from ..errors import UserError
 from . import contract
 from . import manifest as mf
+from .out import write_index
 
 
-class MergeError(ValueError):
+class MergeError(UserError, ValueError):
     pass
 
 
@@ -92,8 +94,6 @@ def merge(out: Path, shards: list[Path], move: bool = False) -> int:
                     if folder.is_dir() and not folder.is_symlink():
                         (out / split / folder.name).mkdir(parents=True, exist_ok=True)
     ordered = [r for _, (_, r) in sorted(records.items())]
-    from ..pipeline.driver import write_index
-
     write_index(out, ordered, metas[0])  # shard configs hold no run settings (the shard included)
     return len(ordered)
 

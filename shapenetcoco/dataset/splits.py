@@ -10,10 +10,11 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from ..errors import UserError
 from .contract import SPLITS
 
 
-class SplitError(ValueError):
+class SplitError(UserError, ValueError):
     pass
 
 

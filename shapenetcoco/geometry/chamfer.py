@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
+from ..errors import UserError
 
 
-class PointsError(ValueError):
+class PointsError(UserError, ValueError):
     """A path that holds no usable point set."""
 
 

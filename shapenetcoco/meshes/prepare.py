@@ -27,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from . import convert, mtl, canonical
 from ..sources.items import MeshItem
 from .textures import Rejected, TextureStage, describe_mode
 
 
-class MeshError(ValueError):
+class MeshError(UserError, ValueError):
     """A mesh that cannot be rendered; the message says why."""
 
 

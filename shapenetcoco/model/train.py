@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from ..errors import UserError
 from . import losses, nets
 from .data import MultiViewDataset, ViewCountBatchSampler, ViewDataset, list_instances
 
@@ -32,7 +33,7 @@ LOG = "log.jsonl"
 RESUMABLE = ("epochs", "device", "progress", "out", "data", "cache", "save_every")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A bad setting, or a resume with different settings."""
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+from ..errors import UserError
 from ..sources.catalog import MANIFESTS
 
 
@@ -15,6 +16,6 @@ def load_preset(variant: str) -> dict:
     """The preset dict of a variant (manifests/variants/<variant>.json), comments dropped."""
     path = MANIFESTS / "variants" / f"{variant}.json"
     if variant not in preset_names():
-        raise ValueError(f"unknown variant {variant!r} (known: {', '.join(preset_names())})")
+        raise UserError(f"unknown variant {variant!r} (known: {', '.join(preset_names())})")
     data = json.loads(path.read_text())
     return {k: v for k, v in data.items() if not k.startswith("_")}

@@ -18,7 +18,6 @@ Layout and guarantees (README "Data format", "Failure behaviour"):
 from __future__ import annotations
 
 import errno
-import fcntl
 import json
 import os
 import platform
@@ -34,20 +33,14 @@ from tqdm import tqdm
 
 from .. import __version__
 from ..dataset import contract
-from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
 from ..dataset import manifest as mf
 from ..dataset.exr import ExrError
-from .blender import RenderError
-from .settings import RenderSettings, RunSettings
+from ..dataset.out import (DatasetMismatch, check_or_write_dataset, clear_partial, hold_lock, make_partial,
+                           only_view_files, sweep_unlisted, write_index)
 from ..sources.items import MeshItem
-
-
-class DatasetMismatch(ValueError):
-    """OUT holds a dataset made with another configuration."""
-
-
-class DatasetBusy(ValueError):
-    """Another run holds OUT's lock."""
+from .blender import RenderError
+from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
+from .settings import RenderSettings, RunSettings
 
 
 DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
@@ -115,28 +108,6 @@ def dataset_record(settings: RenderSettings, counts: dict | None = None) -> dict
     }
 
 
-def check_or_write_dataset(out: Path, settings: RenderSettings) -> None:
-    path = out / contract.DATASET_JSON
-    record = dataset_record(settings)
-    if path.exists():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetMismatch(f"{path} is unreadable ({exc}); use a new OUT folder") from exc
-        if not isinstance(old, dict) or old.get("format") != contract.FORMAT:
-            found = old.get("format") if isinstance(old, dict) else None
-            raise DatasetMismatch(f"{out} holds a dataset of format {found!r}; this version writes "
-                                  f"{contract.FORMAT!r} and cannot resume it: use a new OUT folder "
-                                  "(or the version that made it)")
-        if old.get("config") != record["config"]:
-            changed = sorted(k for k in set(old.get("config", {})) | set(record["config"])
-                             if old.get("config", {}).get(k) != record["config"].get(k))
-            raise DatasetMismatch(f"{out} holds a dataset made with other settings ({', '.join(changed)}); "
-                                  "resume with the same options or choose a new OUT folder")
-        return
-    mf.write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
-
-
 def source_of(item: MeshItem) -> str | dict:
     """The manifest's ``source`` of an item: ``build.source_record``'s, with the fields its source
     adds (``MeshItem.source_extra``; a BOP model: ``{"kind": "bop", ..., "object_id": 1, "units": "mm"}``)."""
@@ -153,22 +124,6 @@ def item_record(item: MeshItem, record: dict) -> dict:
     if item.id_kind is not None:
         record["id_kind"] = item.id_kind
     return record
-
-
-def clear_partial(out: Path) -> None:
-    """Remove ``OUT/.partial``, the build folder a run makes (it holds :data:`contract.PARTIAL_MARK`);
-    any other (:func:`contract.foreign_partial`) is refused, never deleted."""
-    problem = contract.foreign_partial(out)
-    if problem:
-        raise DatasetMismatch(problem)
-    shutil.rmtree(Path(out) / contract.PARTIAL_DIR, ignore_errors=True)
-
-
-def make_partial(out: Path) -> None:
-    """``OUT/.partial`` with its mark, for the builds of this run."""
-    partial = Path(out) / contract.PARTIAL_DIR
-    partial.mkdir()
-    (partial / contract.PARTIAL_MARK).touch()
 
 
 class Generator:
@@ -192,33 +147,13 @@ class Generator:
 
     # ------------------------------------------------------------------ setup
 
-    def lock_out(self) -> None:
-        """Hold OUT/.lock for the run; a second run on the same OUT is refused.
-
-        flock is released by the kernel when the holder dies, so a crashed run
-        never leaves a stale lock behind.
-        """
-        self.lock_file = open(self.out / ".lock", "a+")
-        try:
-            fcntl.flock(self.lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self.lock_file.seek(0)
-            holder = self.lock_file.read().strip() or "another process"
-            self.lock_file.close()
-            raise DatasetBusy(f"{self.out} is being written by {holder}; wait for it to finish "
-                              "or use another OUT folder") from None
-        self.lock_file.seek(0)
-        self.lock_file.truncate()
-        self.lock_file.write(f"pid {os.getpid()} on {platform.node()}\n")
-        self.lock_file.flush()
-
     def prepare_out(self) -> set[str]:
         """Create and lock OUT, check dataset.json, rewrite the manifest with one line per
         finished instance, clear everything unlisted; return the finished keys."""
         out = self.out
         out.mkdir(parents=True, exist_ok=True)
-        self.lock_out()
-        check_or_write_dataset(out, self.settings)
+        self.lock_file = hold_lock(out)
+        check_or_write_dataset(out, dataset_record(self.settings))
         manifest = out / contract.MANIFEST
         manifest.touch()
         mf.repair(manifest)
@@ -239,34 +174,12 @@ class Generator:
             mf.write_atomic(manifest, lines)
         clear_partial(out)
         make_partial(out)
-        self.sweep_unlisted(records)
+        sweep_unlisted(out, records)
         for split in contract.SPLITS:
             for synset in self.synsets:
                 (out / split / synset).mkdir(parents=True, exist_ok=True)
         self.done = set(records)
         return self.done
-
-    def sweep_unlisted(self, records: dict[str, dict]) -> None:
-        """Remove what a killed run installed before its manifest line: an unlisted instance
-        folder whose job file exists and which holds nothing but view files, its job file and
-        its sources. Anything else (a user's files, the original loaders' ``*.cache``) stays."""
-        out = self.out
-        listed = {(r["split"], k) for k, r in records.items()}
-        for split in contract.SPLITS:
-            for folder in sorted((out / split).glob("*/*")):
-                key = contract.instance_key(folder.parent.name, folder.name)
-                if (split, key) in listed or folder.is_symlink() or not folder.is_dir():
-                    continue
-                if (out / contract.job_rel(key)).is_file() and only_view_files(folder):
-                    shutil.rmtree(folder)
-        for folder in sorted((out / contract.SOURCES_DIR).glob("*/*")):
-            key = contract.instance_key(folder.parent.name, folder.name)
-            if key not in records and folder.is_dir() and not folder.is_symlink() and \
-                    (out / contract.job_rel(key)).is_file():
-                shutil.rmtree(folder)
-        for path in sorted((out / contract.JOBS_DIR).glob("*/*.json")):
-            if contract.instance_key(path.parent.name, path.stem) not in records and path.is_file():
-                path.unlink()
 
     # ------------------------------------------------------------------ one instance
 
@@ -435,37 +348,3 @@ class Generator:
         write_index(self.out, mf.read_lines(self.out / contract.MANIFEST), dataset_record(self.settings))
 
 
-def only_view_files(folder: Path) -> bool:
-    """Whether ``folder`` holds only regular files named as view files (what a build writes)."""
-    for entry in folder.iterdir():
-        parsed = contract.parse_frame(entry.name)
-        if entry.is_symlink() or not entry.is_file() or parsed is None or parsed[1] not in contract.VIEW_SUFFIXES:
-            return False
-    return True
-
-
-def write_index(out: Path, records: list[dict], dataset: dict) -> None:
-    """Write the manifest (sorted by key), the split lists and dataset.json with its counts
-    for ``records``: what ``generate`` and ``merge`` leave beside the instance folders."""
-    records = sorted(records, key=lambda r: (r["synset"], r["model_id"]))
-    lines = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)
-    manifest = out / contract.MANIFEST
-    if not manifest.exists() or lines.encode() != manifest.read_bytes():
-        mf.write_atomic(manifest, lines)
-    (out / contract.SPLITS_DIR).mkdir(exist_ok=True)
-    per_split = {s: sorted(contract.record_key(r) for r in records if r["split"] == s) for s in contract.SPLITS}
-    for split, keys in per_split.items():
-        mf.write_atomic(out / contract.split_list_rel(split), "".join(k + "\n" for k in keys))
-    counts = {"instances": len(records), "views": sum(r["views"] for r in records),
-              "per_split": {s: len(k) for s, k in per_split.items()},
-              "per_category": {}}
-    for r in records:
-        counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
-    # categories outside manifests/categories.json: their folder id and what it is (README "Your own objects")
-    own = {r["category"]: {"synset": r["synset"], "id_kind": r["id_kind"]} for r in records if "id_kind" in r}
-    if own:
-        dataset = dict(dataset, categories=dict(sorted(own.items())))
-    if not (out / contract.FAILURES).exists():  # a merge: its shards had no failures
-        mf.write_atomic(out / contract.FAILURES, "")
-    mf.write_atomic(out / contract.DATASET_JSON, json.dumps(dict(dataset, counts=counts), indent=1,
-                                                            sort_keys=True) + "\n")

@@ -113,6 +113,8 @@ from __future__ import annotations
 import math
 import os
 
+from ..errors import UserError
+
 JOB_VERSION = 1
 
 DEVICES = ("cpu", "cuda", "optix", "auto")
@@ -124,8 +126,8 @@ DENOISE_PASSES = ("albedo_normal", "albedo", "none")
 SAMPLING_PATTERNS = ("tabulated_sobol", "blue_noise", "automatic")
 
 
-class JobError(ValueError):
-    pass
+class JobError(UserError, ValueError):
+    """A job file that breaks the schema: the message names the field."""
 
 
 def _number(job_field: str, value, lo=-math.inf, hi=math.inf, integer=False):

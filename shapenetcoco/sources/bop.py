@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from ..errors import UserError
 from .catalog import Category
 from ..dataset.jsonfile import read_json
 from .items import MeshItem
@@ -35,7 +36,7 @@ UNITS = "mm"
 BOUNDS = ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
 
 
-class BopError(ValueError):
+class BopError(UserError, ValueError):
     """A BOP tree that cannot be read: the message names the path and what is wrong."""
 
 

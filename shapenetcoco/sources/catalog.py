@@ -23,6 +23,11 @@ from pathlib import Path
 from typing import Iterable
 
 from ..dataset.jsonfile import read_json
+from ..errors import UserError
+
+class CategoryError(UserError, ValueError):
+    """A category name, synset or --categories-file entry that cannot be used."""
+
 
 # the repository's manifests/ folder, shipped inside the package (pyproject: package-dir)
 MANIFESTS = resources.files("shapenetcoco.manifests")
@@ -61,7 +66,7 @@ def slug(name: str) -> str:
     text = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode().lower()
     text = re.sub(r"[^a-z0-9_-]+", "_", text).strip("_-")[:SLUG_MAX].strip("_-")
     if not text:
-        raise ValueError(f"{name!r} has no letter or digit to name its folder; give NAME=SYNSET "
+        raise CategoryError(f"{name!r} has no letter or digit to name its folder; give NAME=SYNSET "
                          "(e.g. mugs=03797390)")
     return text
 
@@ -84,7 +89,7 @@ def resolve_category(name: str, extra: Iterable[Category] = ()) -> Category:
     if SYNSET.match(key):
         return Category(key, key, (), (), "synset", builtin=False)
     known = ", ".join(sorted({*categories(), *(c.name for c in extra)}))
-    raise ValueError(f"unknown category {name!r} (known: {known}, or a synset id; add others with "
+    raise CategoryError(f"unknown category {name!r} (known: {known}, or a synset id; add others with "
                      "--categories-file)")
 
 
@@ -96,23 +101,23 @@ def category_for(text: str, extra: Iterable[Category] = ()) -> Category:
     extra = tuple(extra)
     name, sep, synset = (part.strip() for part in str(text).partition("="))
     if not name:
-        raise ValueError(f"{text!r} names no category")
+        raise CategoryError(f"{text!r} names no category")
     if not sep:
         try:
             return resolve_category(name, extra)
         except ValueError:
             return Category(name, slug(name), (), (), "slug", builtin=False)
     if not SYNSET.match(synset):
-        raise ValueError(f"{synset!r} after '=' is not a synset id (8 digits, e.g. {name}=03797390)")
+        raise CategoryError(f"{synset!r} after '=' is not a synset id (8 digits, e.g. {name}=03797390)")
     try:
         known = resolve_category(name, extra)
     except ValueError:
         known = None
     if known is not None and known.id_kind == "synset" and known.synset != synset:
-        raise ValueError(f"{known.name} has the synset {known.synset}, not {synset}")
+        raise CategoryError(f"{known.name} has the synset {known.synset}, not {synset}")
     owner = _find(synset, extra) or _find(synset, categories().values())
     if owner is not None and (known is None or owner.name != known.name):
-        raise ValueError(f"{synset} is the synset of {owner.name}; use --category {owner.name} "
+        raise CategoryError(f"{synset} is the synset of {owner.name}; use --category {owner.name} "
                          "or another synset")
     if known is not None and known.synset == synset:
         return known
@@ -122,7 +127,7 @@ def category_for(text: str, extra: Iterable[Category] = ()) -> Category:
 
 def _strings(value, what: str) -> tuple[str, ...]:
     if not isinstance(value, list) or not all(isinstance(v, str) and v.strip() for v in value):
-        raise ValueError(f"{what} must be a list of non-empty strings")
+        raise CategoryError(f"{what} must be a list of non-empty strings")
     return tuple(v.strip() for v in value)
 
 
@@ -136,23 +141,23 @@ def load_categories_file(path: str | Path) -> tuple[Category, ...]:
     synset; names, aliases and synsets are unique in the file. ValueError naming the file
     (and the entry) otherwise."""
     path = Path(path)
-    data = read_json(path)
+    data = read_json(path, CategoryError)
     entries = data.get("categories") if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
-        raise ValueError(f"{path}: expected {{\"categories\": [{{\"name\": ..., \"synset\": ...}}, ...]}} "
+        raise CategoryError(f"{path}: expected {{\"categories\": [{{\"name\": ..., \"synset\": ...}}, ...]}} "
                          "or a list of such entries")
     found: list[Category] = []
     seen: dict[str, str] = {}  # lower-cased name, alias or synset -> the entry's name
     for number, entry in enumerate(entries, 1):
         where = f"{path}: entry {number}"
         if not isinstance(entry, dict):
-            raise ValueError(f"{where} is not an object")
+            raise CategoryError(f"{where} is not an object")
         unknown = sorted(k for k in entry if k not in FILE_KEYS and not str(k).startswith("_"))
         if unknown:
-            raise ValueError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(FILE_KEYS)})")
+            raise CategoryError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(FILE_KEYS)})")
         name = entry.get("name")
         if not isinstance(name, str) or not name.strip() or "=" in name:
-            raise ValueError(f"{where}: 'name' must be a non-empty string without '='")
+            raise CategoryError(f"{where}: 'name' must be a non-empty string without '='")
         name = name.strip()
         where = f"{path}: {name!r}"
         try:
@@ -164,19 +169,19 @@ def load_categories_file(path: str | Path) -> tuple[Category, ...]:
             elif isinstance(synset, str) and SYNSET.match(synset.strip()):
                 folder, kind = synset.strip(), "synset"
             else:
-                raise ValueError(f"'synset' {synset!r} is not a synset id (8 digits)")
+                raise CategoryError(f"'synset' {synset!r} is not a synset id (8 digits)")
         except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
+            raise CategoryError(f"{where}: {exc}") from None
         table = _find(name.lower(), categories().values())
         if table is not None and folder != table.synset:
-            raise ValueError(f"{where}: {table.name} has the synset {table.synset} in manifests/categories.json")
+            raise CategoryError(f"{where}: {table.name} has the synset {table.synset} in manifests/categories.json")
         owner = _find(folder, categories().values()) if kind == "synset" else None
         if owner is not None and owner.name.lower() != name.lower() and table is None:
-            raise ValueError(f"{where}: {folder} is the synset of {owner.name} in manifests/categories.json; "
+            raise CategoryError(f"{where}: {folder} is the synset of {owner.name} in manifests/categories.json; "
                              f"name the entry {owner.name} to give it other aliases or COCO names")
         for key in {name.lower(), folder, *(a.lower() for a in aliases)}:
             if key in seen:
-                raise ValueError(f"{where}: {key!r} is also used by {seen[key]!r}")
+                raise CategoryError(f"{where}: {key!r} is also used by {seen[key]!r}")
             seen[key] = name
         found.append(Category(name, folder, aliases, coco_names, kind, builtin=False))
     return tuple(found)

@@ -39,6 +39,7 @@ import stat
 import warnings
 from pathlib import Path, PurePath
 
+from ..errors import UserError
 from ..dataset import contract
 from .catalog import Category
 from .items import MeshItem, safe_id
@@ -50,7 +51,7 @@ _FORMAT = re.compile(r'"format"\s*:\s*"shapenetcoco')
 _DATASET_JSON_READ = 4 << 20  # bytes of dataset.json looked at
 
 
-class MeshFolderError(ValueError):
+class MeshFolderError(UserError, ValueError):
     """Two mesh files of a ``--meshes`` tree map to one model id."""
 
 

@@ -17,13 +17,14 @@ import stat
 import warnings
 from pathlib import Path
 
+from ..errors import UserError
 from .catalog import Category
 from .items import MeshItem, safe_id
 
 LAYOUTS = {"v2": ("models", "model_normalized.obj"), "v1": ("model.obj",)}
 
 
-class ShapeNetError(ValueError):
+class ShapeNetError(UserError, ValueError):
     pass
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from ..dataset import contract
 from ..dataset.contract import frame_name
 
@@ -20,7 +21,7 @@ EXR_CHANNELS = tuple(c for layer in contract.EXR_LAYERS if layer is not contract
                      for c in layer.channel_names)
 
 
-class PreviewError(Exception):
+class PreviewError(UserError):
     """A preview that cannot be made; ``code`` 2 = bad usage / not an instance or dataset, 1 = bad data."""
 
     def __init__(self, message: str, code: int = 1):

@@ -16,6 +16,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
 import numpy as np
+from ...errors import UserError
 
 # ----------------------------------------------------------------------------
 # constants
@@ -86,7 +87,7 @@ SKIMAGE_PHOTO_NAMES = (
 _FILTER_SUPPORT = 2.0
 
 
-class BackgroundError(ValueError):
+class BackgroundError(UserError, ValueError):
     """A background source or image cannot be used (message names the file)."""
 
 
