@@ -38,6 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
+from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, raw_name
 from shapenetcoco.pipeline import composite  # noqa: E402
 from shapenetcoco.dataset.exr import read_channels  # noqa: E402
 from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
@@ -134,9 +135,9 @@ def images(job, meta, backgrounds, folder: Path):
     out = []
     for view in job["views"]:
         i = view["index"]
-        rgb = read_channels(folder / f"rgb_{i:04d}.exr")
+        rgb = read_channels(folder / raw_name(RAW_RGB, i))
         image = composite.composite(np.stack([rgb[c] for c in "RGB"], -1), rgb["A"], backgrounds[i])
-        peel = folder / f"peel_{i:04d}.exr"
+        peel = folder / raw_name(RAW_PEEL, i)
         mask = np.rint(read_channels(peel)["hits.X"]) >= 1 if peel.exists() else None
         out.append((image, mask))
     return out

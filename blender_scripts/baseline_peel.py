@@ -17,9 +17,13 @@ import os
 import numpy as np
 
 from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb
+from shapenetcoco.pipeline.job import (PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_PEEL,
+                                       layer_pass, raw_name)
 
-LAST = ("nocs_last.R", "nocs_last.G", "nocs_last.B", "depth_last.X", "albedo_last.R",
-        "albedo_last.G", "albedo_last.B")
+LAST = tuple(f"{PASS_NOCS_LAST}.{c}" for c in "RGB") + (f"{PASS_DEPTH_LAST}.X",) + tuple(
+    f"{PASS_ALBEDO_LAST}.{c}" for c in "RGB")
+FIRST = {f"{PASS_NOCS_LAST}.{c}": f"{layer_pass('nocs', 0)}.{c}" for c in "RGB"} | {
+    f"{PASS_DEPTH_LAST}.X": f"{layer_pass('depth', 0)}.X"}
 
 
 def peel_per_layer(scene, cam, views, raw, width, height, count_image, *, place_camera, render_to) -> float:
@@ -45,20 +49,19 @@ def peel_per_layer(scene, cam, views, raw, width, height, count_image, *, place_
             seconds += render_to(scene, out, True)
             passes = read_channels(out)
             os.remove(out)
-            hit = passes["depth_last.X"] > 0
+            hit = passes[f"{PASS_DEPTH_LAST}.X"] > 0
             if not hit.any() or k >= limit:
                 break
             layers.append((hit, passes))
         hits = np.zeros((height, width), np.float32)
         combined = {f"ViewLayer.{name}": np.zeros((height, width), np.float32) for name in
-                    LAST + ("nocs_0.R", "nocs_0.G", "nocs_0.B", "depth_0.X")}
+                    LAST + tuple(FIRST.values())}
         for k, (hit, passes) in enumerate(layers):
             hits += hit
             for name in LAST:
                 combined[f"ViewLayer.{name}"][hit] = passes[name][hit]
-                if k == 0 and not name.startswith("albedo"):
-                    first = name.replace("last", "0")
-                    combined[f"ViewLayer.{first}"][hit] = passes[name][hit]
-        combined["ViewLayer.hits.X"] = hits
-        write_channels(os.path.join(raw, f"peel_{view['index']:04d}.exr"), combined, compression="none")
+                if k == 0 and name in FIRST:
+                    combined[f"ViewLayer.{FIRST[name]}"][hit] = passes[name][hit]
+        combined[f"ViewLayer.{PASS_HITS}.X"] = hits
+        write_channels(os.path.join(raw, raw_name(RAW_PEEL, view["index"])), combined, compression="none")
     return seconds

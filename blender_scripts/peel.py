@@ -27,6 +27,8 @@ from __future__ import annotations
 import bmesh
 import bpy
 
+from shapenetcoco.pipeline.job import PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, layer_pass
+
 CATCHER_NAME = "__peel_catcher"
 
 
@@ -144,17 +146,17 @@ def build_peel_material(material, nocs: dict, layers: int, count_image):
     view_z = g.new("ShaderNodeCameraData").outputs["View Z Depth"]
     one = g.new("ShaderNodeValue")
     one.outputs[0].default_value = 1.0
-    g.aov("hits", one.outputs[0], "VALUE")
+    g.aov(PASS_HITS, one.outputs[0], "VALUE")
     for k in range(layers):
         gate = g.equals(depth_in_layer, float(k))
-        g.aov(f"nocs_{k}", g.gated(gate, vec_socket=nocs_vec), "COLOR")
-        g.aov(f"depth_{k}", g.gated(gate, value_socket=view_z), "VALUE")
+        g.aov(layer_pass("nocs", k), g.gated(gate, vec_socket=nocs_vec), "COLOR")
+        g.aov(layer_pass("depth", k), g.gated(gate, value_socket=view_z), "VALUE")
     count_tex = g.new("ShaderNodeTexImage", image=count_image, interpolation="Closest", extension="EXTEND")
     g.links.new(texcoord.outputs["Window"], count_tex.inputs["Vector"])
     gate_last = g.equals(depth_in_layer, g.math("SUBTRACT", count_tex.outputs["Color"], 1.0))
-    g.aov("nocs_last", g.gated(gate_last, vec_socket=nocs_vec), "COLOR")
-    g.aov("depth_last", g.gated(gate_last, value_socket=view_z), "VALUE")
-    g.aov("albedo_last", g.gated(gate_last, vec_socket=albedo), "COLOR")
+    g.aov(PASS_NOCS_LAST, g.gated(gate_last, vec_socket=nocs_vec), "COLOR")
+    g.aov(PASS_DEPTH_LAST, g.gated(gate_last, value_socket=view_z), "VALUE")
+    g.aov(PASS_ALBEDO_LAST, g.gated(gate_last, vec_socket=albedo), "COLOR")
     return peel
 
 
@@ -167,15 +169,15 @@ def build_portal_material(material, nocs: dict, layers: int):
     g.links.new(g.mix(back, _transparent(g), g.new("ShaderNodeHoldout").outputs[0]), output.inputs["Surface"])
     nocs_vec, _ = _nocs(g, nocs)
     view_z = g.new("ShaderNodeCameraData").outputs["View Z Depth"]
-    g.aov("hits", out, "VALUE")
+    g.aov(PASS_HITS, out, "VALUE")
     for k in range(layers):
         gate = g.math("MULTIPLY", g.equals(depth_in_layer, float(k)), out)
-        g.aov(f"nocs_{k}", g.gated(gate, vec_socket=nocs_vec), "COLOR")
-        g.aov(f"depth_{k}", g.gated(gate, value_socket=view_z), "VALUE")
-        g.aov(f"albedo_{k}", g.gated(gate, vec_socket=albedo), "COLOR")  # for rays that find no way back
-    g.aov("nocs_last", g.gated(back, vec_socket=nocs_vec), "COLOR")
-    g.aov("depth_last", g.gated(back, value_socket=view_z), "VALUE")
-    g.aov("albedo_last", g.gated(back, vec_socket=albedo), "COLOR")
+        g.aov(layer_pass("nocs", k), g.gated(gate, vec_socket=nocs_vec), "COLOR")
+        g.aov(layer_pass("depth", k), g.gated(gate, value_socket=view_z), "VALUE")
+        g.aov(layer_pass("albedo", k), g.gated(gate, vec_socket=albedo), "COLOR")  # for rays that find no way back
+    g.aov(PASS_NOCS_LAST, g.gated(back, vec_socket=nocs_vec), "COLOR")
+    g.aov(PASS_DEPTH_LAST, g.gated(back, value_socket=view_z), "VALUE")
+    g.aov(PASS_ALBEDO_LAST, g.gated(back, vec_socket=albedo), "COLOR")
     return peel
 
 

@@ -13,7 +13,6 @@ import numpy as np
 from mathutils import Matrix
 
 MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
-ENVIRONMENT_MAP_RESOLUTION = 512  # importance map of a panorama that lights the object
 DENOISE_PASSES = {"albedo_normal": "RGB_ALBEDO_NORMAL", "albedo": "RGB_ALBEDO", "none": "RGB"}  # OIDN guides
 
 
@@ -48,7 +47,7 @@ def setup_render(scene, settings: dict) -> None:
     scene.view_settings.exposure = 0.0
     scene.view_settings.gamma = 1.0
     cycles = scene.cycles
-    cycles.seed = int(settings.get("seed", 0)) % (2**31)
+    cycles.seed = int(settings["seed"]) % (2**31)
     cycles.use_animated_seed = False
     cycles.use_adaptive_sampling = False
     cycles.sample_offset = 0
@@ -82,7 +81,7 @@ def setup_device(scene, device: str) -> str:
 
 def set_rgb_engine(scene, settings: dict) -> None:
     """Cycles (default) or EEVEE for the shaded RGB; the maps always come from Cycles."""
-    if settings.get("engine", "cycles") == "eevee":
+    if settings["engine"] == "eevee":
         for name in ("BLENDER_EEVEE", "BLENDER_EEVEE_NEXT"):
             try:
                 scene.render.engine = name
@@ -98,7 +97,7 @@ def set_shading_quality(scene, settings: dict) -> None:
     """Settings of the shaded RGB render."""
     cycles = scene.cycles
     cycles.samples = int(settings["samples"])
-    cycles.max_bounces = int(settings.get("max_bounces", 4))
+    cycles.max_bounces = int(settings["max_bounces"])
     cycles.diffuse_bounces = min(cycles.max_bounces, 2)
     cycles.glossy_bounces = min(cycles.max_bounces, 2)
     cycles.transmission_bounces = min(cycles.max_bounces, 4)
@@ -107,20 +106,20 @@ def set_shading_quality(scene, settings: dict) -> None:
     cycles.caustics_refractive = False
     cycles.pixel_filter_type = "BLACKMAN_HARRIS"
     cycles.filter_width = 1.5
-    cycles.use_light_tree = bool(settings.get("light_tree", True))
-    cycles.sampling_pattern = settings.get("sampling_pattern", "tabulated_sobol").upper()
-    threshold = float(settings.get("adaptive_threshold", 0.0))
+    cycles.use_light_tree = bool(settings["light_tree"])
+    cycles.sampling_pattern = settings["sampling_pattern"].upper()
+    threshold = float(settings["adaptive_threshold"])
     cycles.use_adaptive_sampling = threshold > 0
     if threshold > 0:
         cycles.adaptive_threshold = threshold
-        cycles.adaptive_min_samples = int(settings.get("adaptive_min_samples", 0))
-    denoise = settings.get("denoise", "fast")
+        cycles.adaptive_min_samples = int(settings["adaptive_min_samples"])
+    denoise = settings["denoise"]
     cycles.use_denoising = denoise != "none"
     if cycles.use_denoising:
         cycles.denoiser = "OPENIMAGEDENOISE"
         cycles.denoising_prefilter = "FAST" if denoise == "fast" else "ACCURATE"
-        cycles.denoising_quality = settings.get("denoise_quality", "high").upper()
-        cycles.denoising_input_passes = DENOISE_PASSES[settings.get("denoise_passes", "albedo_normal")]
+        cycles.denoising_quality = settings["denoise_quality"].upper()
+        cycles.denoising_input_passes = DENOISE_PASSES[settings["denoise_passes"]]
         cycles.denoising_use_gpu = False
 
 
@@ -217,7 +216,7 @@ def default_material(white: bool = False):
     return mat
 
 
-def setup_world(scene, world_spec: dict, panoramas=(), map_resolution: int = ENVIRONMENT_MAP_RESOLUTION) -> dict:
+def setup_world(scene, world_spec: dict, panoramas, map_resolution: int) -> dict:
     """The world: a constant background colour, and a switchable environment branch.
 
     Returns the handle that :func:`set_environment` takes. The environment branch looks
@@ -233,8 +232,8 @@ def setup_world(scene, world_spec: dict, panoramas=(), map_resolution: int = ENV
     world.use_nodes = True
     nodes, links = world.node_tree.nodes, world.node_tree.links
     background = nodes.get("Background")
-    colour = world_spec.get("color", [1.0, 1.0, 1.0])
-    strength = float(world_spec.get("strength", 0.5))
+    colour = world_spec["color"]
+    strength = float(world_spec["strength"])
     background.inputs["Color"].default_value = (*colour, 1.0)
     background.inputs["Strength"].default_value = strength
     coords = nodes.new("ShaderNodeTexCoord")
@@ -357,7 +356,7 @@ def place_lights(scene, lights: list, existing: list) -> list:
         obj.hide_render = False
         obj.data.energy = float(spec["energy"])
         obj.data.size = float(spec["size"])
-        obj.data.color = spec.get("color", [1.0, 1.0, 1.0])
+        obj.data.color = spec["color"]
         obj.matrix_world = Matrix(np.asarray(spec["matrix_world"], dtype=np.float64).tolist())
     for obj in existing[len(lights):]:
         obj.hide_render = True

@@ -79,7 +79,10 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
-from shapenetcoco.pipeline.job import JobError, check_job  # noqa: E402,F401
+from shapenetcoco.pipeline.job import (  # noqa: E402,F401
+    PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_PEEL, RAW_RGB, check_job, layer_pass, peel_passes,
+    raw_name, with_defaults,
+)
 from peel import build_peel_material, build_portal_material, make_catcher  # noqa: E402
 from scene_setup import (  # noqa: E402
     reset_scene,
@@ -97,7 +100,6 @@ from scene_setup import (  # noqa: E402
     mesh_vertices,
     object_box,
     set_border,
-    ENVIRONMENT_MAP_RESOLUTION,
 )
 
 COUNT_IMAGE_NAME = "__peel_count"
@@ -106,7 +108,6 @@ COUNT_IMAGE_NAME = "__peel_count"
 # --------------------------------------------------------------------------- job
 
 PEEL_MARGIN = 1  # pixels around the projected mesh in the peel renders (pixel-centre rays only)
-RGB_MARGIN = 8   # default pixels around it in the shaded render: pixel filter and denoiser context
 
 
 def render_to(scene, path: str, multilayer: bool) -> float:
@@ -166,19 +167,19 @@ def fill_misses(channels: dict, layers: int) -> int:
     """Pixels with hits whose ray, sent back, found no surface (a grazing silhouette, the
     returning ray a float rounding away from the outgoing one): take the last hit from the
     deepest first layer known (exact where hits <= layers). Returns their number."""
-    hits = np.rint(channels["hits.X"]).astype(np.int64)
-    miss = (hits >= 1) & ~(channels["depth_last.X"] > 0)
+    hits = np.rint(channels[f"{PASS_HITS}.X"]).astype(np.int64)
+    miss = (hits >= 1) & ~(channels[f"{PASS_DEPTH_LAST}.X"] > 0)
     if miss.any():
         deepest = np.minimum(hits - 1, layers - 1)
         for k in range(layers):
             sel = miss & (deepest == k)
-            channels["depth_last.X"][sel] = channels[f"depth_{k}.X"][sel]
+            channels[f"{PASS_DEPTH_LAST}.X"][sel] = channels[f"{layer_pass('depth', k)}.X"][sel]
             for c in "RGB":
-                channels[f"nocs_last.{c}"][sel] = channels[f"nocs_{k}.{c}"][sel]
-                channels[f"albedo_last.{c}"][sel] = channels[f"albedo_{k}.{c}"][sel]
+                channels[f"{PASS_NOCS_LAST}.{c}"][sel] = channels[f"{layer_pass('nocs', k)}.{c}"][sel]
+                channels[f"{PASS_ALBEDO_LAST}.{c}"][sel] = channels[f"{layer_pass('albedo', k)}.{c}"][sel]
     for k in range(layers):  # needed only here
         for c in "RGB":
-            channels.pop(f"albedo_{k}.{c}")
+            channels.pop(f"{layer_pass('albedo', k)}.{c}")
     return int(miss.sum())
 
 
@@ -189,12 +190,7 @@ def camera_centre(view: dict) -> np.ndarray:
 
 def add_aovs(scene, layers: int, albedo_layers: bool) -> None:
     view_layer = scene.view_layers[0]
-    names = [("hits", "VALUE"), ("nocs_last", "COLOR"), ("depth_last", "VALUE"), ("albedo_last", "COLOR")]
-    for k in range(layers):
-        names += [(f"nocs_{k}", "COLOR"), (f"depth_{k}", "VALUE")]
-        if albedo_layers:
-            names.append((f"albedo_{k}", "COLOR"))
-    for name, kind in names:
+    for name, kind in peel_passes(layers, albedo_layers):
         aov = view_layer.aovs.add()
         aov.name, aov.type = name, kind
     view_layer.use_pass_combined = False
@@ -225,12 +221,11 @@ def run_job(job: dict) -> dict:
     settings = job["render"]
     width, height = settings["width"], settings["height"]
     full = (0, 0, width, height)
-    crop = bool(settings.get("crop", False))
+    crop = bool(settings["crop"])
     setup_render(scene, settings)
-    device = setup_device(scene, settings.get("device", "cpu"))
+    device = setup_device(scene, settings["device"])
     panoramas = [v["environment"]["path"] for v in job["views"] if v.get("environment")]
-    world = setup_world(scene, job.get("world", {}), panoramas,
-                        int(settings.get("environment_map", ENVIRONMENT_MAP_RESOLUTION)))
+    world = setup_world(scene, job["world"], panoramas, int(settings["environment_map"]))
     objects = import_mesh(job["mesh"]["path"])
     vertices = mesh_vertices(objects) if crop else None
     cam = make_camera(scene, settings)
@@ -239,10 +234,10 @@ def run_job(job: dict) -> dict:
     timings["setup"] = time.perf_counter() - t0
     views = job["views"]
 
-    if settings.get("rgb", True):
+    if settings["rgb"]:
         set_rgb_engine(scene, settings)
         set_shading_quality(scene, settings)
-        margin = int(settings.get("crop_margin", RGB_MARGIN))
+        margin = int(settings["crop_margin"])
         lights: list = []
         rgb_seconds: dict[int, float] = {}
         rgb_cpu: dict[int, float] = {}
@@ -250,9 +245,9 @@ def run_job(job: dict) -> dict:
         for view in sorted(views, key=lambda v: (v.get("environment") or {}).get("path", "")):
             cpu = time.process_time()
             place_camera(cam, view, width, height)
-            lights = place_lights(scene, view.get("lights", []), lights)
+            lights = place_lights(scene, view["lights"], lights)
             set_environment(world, view.get("environment"))
-            path = os.path.join(raw, f"rgb_{view['index']:04d}.exr")
+            path = os.path.join(raw, raw_name(RAW_RGB, view["index"]))
             if crop:
                 box = object_box(vertices, view, width, height, margin)
                 seconds = sum(render_box(scene, path, False, box, width, height, rgb_channel))
@@ -267,7 +262,7 @@ def run_job(job: dict) -> dict:
             obj.hide_render = True
         set_environment(world, None)  # the peel renders see no light
         scene.render.engine = "CYCLES"
-    if settings.get("peel", True):
+    if settings["peel"]:
         peel_views(job, scene, world, objects, vertices, cam, timings, per_view, per_view_cpu)
     timings["total"] = time.perf_counter() - t0
     timings["per_view"] = per_view  # the first view's renders also build the BVH; later ones reuse it
@@ -291,8 +286,8 @@ def peel_views(job, scene, world, objects, vertices, cam, timings: dict, per_vie
     raw = job["raw_dir"]
     views = job["views"]
     t1 = time.perf_counter()
-    layers = int(settings.get("layers", 1))
-    mode = settings.get("peel_mode", "portal")
+    layers = int(settings["layers"])
+    mode = settings["peel_mode"]
     if mode == "portal":
         add_aovs(scene, layers, albedo_layers=True)
         swap_materials(objects, lambda m: build_portal_material(m, job["nocs"], layers))
@@ -326,7 +321,7 @@ def peel_views(job, scene, world, objects, vertices, cam, timings: dict, per_vie
         cpu = time.process_time()
         place_camera(cam, view, width, height)
         box = object_box(vertices, view, width, height, PEEL_MARGIN) if crop else full
-        out = os.path.join(raw, f"peel_{view['index']:04d}.exr")
+        out = os.path.join(raw, raw_name(RAW_PEEL, view["index"]))
         if mode == "portal":
             misses = []
             first, last = render_box(scene, out, True, box, width, height, peel_channel,
@@ -356,7 +351,7 @@ def two_pass_view(scene, view, raw, out, box, width, height, count_image) -> tup
     start = time.perf_counter()
     x0, y0, x1, y1 = box
     count = np.zeros((height, width), np.float32)
-    count[y0:y1, x0:x1] = read_channels(first)["hits.X"]
+    count[y0:y1, x0:x1] = read_channels(first)[f"{PASS_HITS}.X"]
     # a new file name per view: a reload of the same path does not reach Cycles'
     # persistent data, a changed filepath does
     view_count = os.path.join(raw, f"count_{view['index']:04d}.exr")
@@ -421,7 +416,7 @@ def main() -> int:
             with open(path) as f:
                 job = json.load(f)
             check_job(job)
-            timings = run_job(job)
+            timings = run_job(with_defaults(job))
             answer = {"job": path, "ok": True, "timings": timings}
         except Exception as exc:  # reported to the parent, which records the failure
             traceback.print_exc(file=sys.stderr)

@@ -19,6 +19,9 @@ from . import __version__, options
 from .dataset import contract, splits
 from .errors import ArgError, UserError
 from .pipeline import defaults
+from .pipeline.defaults import GENERATE
+from .pipeline.executors import EXECUTORS
+from .pipeline.job import DENOISERS, DEVICES, ENGINES
 from .pipeline.settings import LIGHTING, QUALITY, QUALITY_HELP
 from .sources.items import FRONT_AXES, UP_AXES
 
@@ -90,11 +93,11 @@ def main() -> None:
               help="--meshes, --bop: the direction the objects' fronts face in the files [default: -z with --up y "
                    "(ShapeNet v2: cars face -Z), -y with --up z (Blender's front view)]; must be perpendicular "
                    "to --up.")
-@click.option("--categories", default="cars,chairs,airplanes", show_default=True,
+@click.option("--categories", default=GENERATE["categories"], show_default=True,
               help="Comma-separated categories (names or synsets, also of --categories-file) for --shapenet "
                    "and the embedded default.")
-@click.option("--limit", type=int, help="At most N instances per category (embedded default: 4).")
-@click.option("--variant", type=click.Choice(defaults.preset_names()), default="coco", show_default=True,
+@click.option("--limit", type=int, help=f"At most N instances per category (embedded default: {GENERATE['limit']}).")
+@click.option("--variant", type=click.Choice(defaults.preset_names()), default=GENERATE["variant"], show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
 @click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
 @click.option("--width", type=int, help="Image width in pixels, 8..16384 (the intrinsics scale with it unless "
@@ -105,8 +108,8 @@ def main() -> None:
 @click.option("--cx", type=float, help="Principal point x in pixels (OpenCV, pixel centres at integers).")
 @click.option("--cy", type=float, help="Principal point y in pixels.")
 @click.option("--samples", type=int, help="Cycles samples of the RGB render.")
-@click.option("--denoise", type=click.Choice(["fast", "accurate", "none"]), help="OpenImageDenoise prefilter.")
-@click.option("--quality", type=click.Choice(list(QUALITY)), default="default", show_default=True,
+@click.option("--denoise", type=click.Choice(DENOISERS), help="OpenImageDenoise prefilter.")
+@click.option("--quality", type=click.Choice(list(QUALITY)), default=GENERATE["quality"], show_default=True,
               help=QUALITY_HELP)
 @click.option("--distance", metavar="LO,HI|D",
               help="Camera distance in bounding-box diagonals: LO,HI (uniform) or one value (fixed) "
@@ -121,29 +124,29 @@ def main() -> None:
 @click.option("--layers", type=int, help="Also write the first K depth-peeling layers (nocs_kK, depth_kK).")
 @click.option("--backgrounds", help="Photo folder (e.g. COCO train2017), or panoramas | skimage | white "
               "[coco: panoramas; plain: white].")
-@click.option("--lighting", type=click.Choice(LIGHTING), default="auto", show_default=True,
+@click.option("--lighting", type=click.Choice(LIGHTING), default=GENERATE["lighting"], show_default=True,
               help="auto: the panorama lights the object when backgrounds are panoramas, else the paper's "
                    "camera-relative lights; camera: always the camera-relative lights; environment: the "
                    "panorama (needs --backgrounds panoramas).")
 @click.option("--coco-annotations", type=click.Path(path_type=Path),
               help="COCO instances_*.json: skip photos showing the rendered category.")
-@click.option("--split", "split_text", default="0.8,0.1,0.1", show_default=True,
+@click.option("--split", "split_text", default=GENERATE["split"], show_default=True,
               help="train,val,test fractions, assigned by hashing the model id.")
 @click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
-@click.option("--workers", "workers_text", default="auto", show_default=True,
+@click.option("--workers", "workers_text", default=GENERATE["workers"], show_default=True,
               help="Blender processes in parallel: N, or auto (one per core, or per --threads cores; at most "
                    "one per instance left and per 1.5 GB of free memory; one per GPU on GPU devices).")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of every random choice.")
-@click.option("--timeout", type=float, default=900.0, show_default=True,
+@click.option("--seed", type=int, default=GENERATE["seed"], show_default=True, help="Seed of every random choice.")
+@click.option("--timeout", type=float, default=GENERATE["timeout"], show_default=True,
               help="Seconds per instance's Blender phase (the worker is killed and restarted).")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
 @click.option("--memory-limit", type=int, help="Address-space cap per Blender worker, in MB (a mesh over it fails).")
-@click.option("--device", type=click.Choice(["cpu", "cuda", "optix", "auto"]), default="cpu", show_default=True,
+@click.option("--device", type=click.Choice(DEVICES), default=GENERATE["device"], show_default=True,
               help="Cycles device (auto: OptiX, then CUDA, then the CPU).")
 @click.option("--gpus", help="GPU indices, e.g. 0,1: worker k renders on GPU gpus[k % n].")
-@click.option("--engine", type=click.Choice(["cycles", "eevee"]), default="cycles", show_default=True,
+@click.option("--engine", type=click.Choice(ENGINES), default=GENERATE["engine"], show_default=True,
               help="Renderer of the RGB images (the maps always come from Cycles' peeling).")
-@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+@click.option("--executor", type=click.Choice(EXECUTORS), default=GENERATE["executor"], show_default=True,
               help="Local process pool, or a Ray cluster (OUT on a filesystem every node sees).")
 @click.option("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: start a local one).")
 @click.option("--shard", help="I/N: only the I-th of N stable, disjoint parts of the instances (0 <= I < N).")
@@ -159,23 +162,27 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .pipeline.executors import make_executor
     from .pipeline.driver import Generator
-    from .sources.select import describe_background, select
+    from .sources.select import SourceOptions, describe_background, select
 
     try:
         workers = options.parse_workers(workers_text)
         options.check_out(out)
-        settings = options.render_settings(variant, views, width, height, focal, cx, cy, samples, denoise,
-                                           distance, elevation, azimuth, layers, seed, half, engine, lighting,
-                                           quality)
+        settings = options.render_settings(variant, views=views, width=width, height=height, focal=focal, cx=cx,
+                                           cy=cy, samples=samples, denoise=denoise, distance=distance,
+                                           elevation=elevation, azimuth=azimuth, layers=layers, seed=seed,
+                                           half=half, engine=engine, lighting=lighting, quality=quality)
         background_kind = backgrounds if backgrounds is not None else settings.background["kind"]
         options.check_lighting(lighting, background_kind)
-        run = options.run_options(out, timeout, memory_limit, threads, no_pin, device, gpus, executor,
-                                  ray_address, shard, progress=not no_progress)
+        run = options.run_options(out, timeout=timeout, memory_limit=memory_limit, threads=threads, no_pin=no_pin,
+                                  device=device, gpus=gpus, executor=executor, ray_address=ray_address,
+                                  shard=shard, progress=not no_progress)
         with warnings.catch_warnings(record=True) as caught:  # discovery's warnings: one line each
             warnings.simplefilter("always")
-            chosen = select(shapenet_dir, mesh_dir, category, categories, limit, seed, background_kind,
-                            coco_annotations, split_text, split_file, up, front, categories_file, bop_dir,
-                            per_object)
+            source = SourceOptions(shapenet=shapenet_dir, meshes=mesh_dir, bop=bop_dir, per_object=per_object,
+                                   category=category, categories=categories, categories_file=categories_file,
+                                   limit=limit, seed=seed, up=up, front=front)
+            chosen = select(source, backgrounds=background_kind, coco_annotations=coco_annotations,
+                            split_text=split_text, split_file=split_file)
         for caught_warning in caught:
             click.echo(f"warning: {caught_warning.message}", err=True)
         options.check_out_apart(out, input_roots(chosen.source, backgrounds))
@@ -189,7 +196,7 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
         settings = settings.replace(source=chosen.source, split=chosen.split,  # paths as given, not this machine's
                                     background=describe_background(chosen.background, background_kind,
                                                                    coco_annotations))
-        gen = Generator(out, settings, items, chosen.split_of, chosen.background, progress=run.progress,
+        gen = Generator(out, settings, items, chosen.split_of, background=chosen.background, progress=run.progress,
                         synsets=tuple(c.synset for c in chosen.categories))
         done = gen.prepare_out()
         run = options.size_run(run, workers, len([i for i in items if i.key not in done]), found_gpus)

@@ -13,6 +13,7 @@ from pathlib import Path
 from .dataset import contract
 from .dataset.out import foreign_partial
 from .pipeline import defaults
+from .pipeline.defaults import GENERATE
 from .errors import ArgError
 from .pipeline.settings import LIGHTING, QUALITY, RenderSettings, RunSettings
 
@@ -182,19 +183,25 @@ def distance_warning(settings: RenderSettings, given: bool) -> str | None:
             "views nearer than that may cut the object off at the image border")
 
 
-def check_lighting(lighting: str, background: str) -> None:
-    """``--lighting environment`` needs the panorama backgrounds (their light is the environment)."""
+def check_lighting_name(lighting: str) -> None:
+    """``--lighting`` is one of :data:`settings.LIGHTING`."""
     if lighting not in LIGHTING:
         raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
+
+
+def check_lighting(lighting: str, background: str) -> None:
+    """``--lighting`` is known, and ``environment`` has the panorama backgrounds (their light is
+    the environment)."""
+    check_lighting_name(lighting)
     if lighting == "environment" and background != "panoramas":
         raise ArgError("--lighting", f"environment lights the object with the panorama behind it, so it needs "
                        f"--backgrounds panoramas (this run's backgrounds: {background}); use auto or camera")
 
 
-def render_settings(variant: str, views=None, width=None, height=None, focal=None, cx=None, cy=None,
+def render_settings(variant: str, *, views=None, width=None, height=None, focal=None, cx=None, cy=None,
                     samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
-                    seed: int = 0, half: bool = False, engine: str = "cycles",
-                    lighting: str = "auto", quality: str = "default") -> RenderSettings:
+                    seed: int = GENERATE["seed"], half: bool = False, engine: str = GENERATE["engine"],
+                    lighting: str = GENERATE["lighting"], quality: str = GENERATE["quality"]) -> RenderSettings:
     """The variant's preset with every option given on the command line applied and checked.
     ``quality`` puts a ``QUALITY`` level over the preset; ``samples`` and ``denoise`` go over both.
 
@@ -204,8 +211,7 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
     """
     if variant not in defaults.preset_names():
         raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(defaults.preset_names())})")
-    if lighting not in LIGHTING:
-        raise ArgError("--lighting", f"expected one of {', '.join(LIGHTING)}, got {lighting!r}")
+    check_lighting_name(lighting)
     try:
         preset = defaults.load_preset(variant)
     except ValueError as exc:
@@ -264,7 +270,7 @@ def render_settings(variant: str, views=None, width=None, height=None, focal=Non
         raise ArgError("--variant", f"preset {variant!r} is malformed ({exc})") from None
 
 
-def run_options(out: Path, timeout: float, memory_limit: int | None, threads: int | None, no_pin: bool,
+def run_options(out: Path, *, timeout: float, memory_limit: int | None, threads: int | None, no_pin: bool,
                 device: str, gpus: str | None, executor: str, ray_address: str | None, shard: str | None,
                 progress: bool) -> RunSettings:
     """The run settings as given; workers and threads are sized later (:func:`size_run`)."""

@@ -152,36 +152,121 @@ def instances(out: Path) -> list[dict]:
 
 # ------------------------------------------------------------------ the blender marker
 #
-# A test "starts Blender" when it uses a dataset fixture, or its module runs `generate`
-# or a WorkerProcess anywhere; such tests get the `blender` marker, so that
-# `pytest -m "not blender"` runs the pure-Python rest in seconds. To keep the marker
-# honest, every other test runs with SHAPENETCOCO_NO_BLENDER=1, which makes starting a
-# Blender worker fail with a message naming the marker.
+# `blender` marks the tests that start Blender (bpy) worker processes, so that
+# `pytest -m "not blender"` runs the pure-Python rest in about a minute. A test gets it
+#   - through a fixture: it uses, directly or through other fixtures, one of BLENDER_FIXTURES
+#     (datasets made once per session or module with `generate`, a shared worker); or
+#   - explicitly: `@pytest.mark.blender` on the test (or on one `pytest.param`), or
+#     `pytestmark = pytest.mark.blender` in a module whose every test starts Blender.
+# No test's source is read. The marker is checked both ways as the tests run, through the
+# worker client's test hook (`_note_for_tests` in shapenetcoco/pipeline/blender.py): each
+# worker start (or refused start) and each job for a running worker, in this process or in any
+# subprocess (the CLI, Ray's actors), appends a line to the file SHAPENETCOCO_BLENDER_LOG names.
+#   - an unmarked test runs with SHAPENETCOCO_NO_BLENDER=1 (set before its fixtures): a worker
+#     start raises a RenderError that names the marker, and a test that used Blender anyway
+#     (one that expected a failed instance, say) errors at teardown;
+#   - a test marked explicitly, not through a fixture, that passes without a worker starting
+#     or taking a job errors at teardown, asking to remove the marker; so does the test whose
+#     setup made a BLENDER_FIXTURES fixture that started none.
+# To re-check which marked tests start Blender: `SHAPENETCOCO_NO_BLENDER=1 pytest -m blender`
+# refuses every start; the tests that still pass, and that the hook logs nothing for, do not.
+# Blender run outside WorkerProcess (`blender_scripts/devices.py`, the CLI's --device probe) is
+# not seen by the hook.
 
 BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "real_meshes", "offset_dataset", "plain", "coco",
                     "tiny", "outputs"}
-BLENDER_CALLS = ('"generate"', "WorkerProcess(", "'generate'", "merge_shards(", "render_job(")
+NO_BLENDER, BLENDER_LOG = "SHAPENETCOCO_NO_BLENDER", "SHAPENETCOCO_BLENDER_LOG"
+_EXPLICIT = pytest.StashKey[bool]()  # marked by its own, its class's or its module's marker
+_VIA_FIXTURE = pytest.StashKey[bool]()
+_LOG_AT = pytest.StashKey[int]()  # size of the log when the test's setup began
+_PASSED = pytest.StashKey[bool]()  # setup and call passed (not skipped)
+_blender_log: Path | None = None
+_outer_no_blender: str | None = None
 
 
-def starts_blender(item) -> bool:
-    import inspect
+def pytest_configure(config):
+    global _blender_log, _outer_no_blender
+    import tempfile
 
-    if BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())):
-        return True
+    fd, name = tempfile.mkstemp(prefix="shapenetcoco-blender-", suffix=".log")
+    os.close(fd)
+    _blender_log = Path(name)
+    os.environ[BLENDER_LOG] = name  # inherited by every process the tests start
+    _outer_no_blender = os.environ.get(NO_BLENDER)
+
+
+def pytest_unconfigure(config):
+    if _blender_log is not None and os.environ.get(BLENDER_LOG) == str(_blender_log):
+        os.environ.pop(BLENDER_LOG)
+        _blender_log.unlink(missing_ok=True)
+
+
+def _log_size() -> int:
     try:
-        source = inspect.getsource(item.module)
-    except (OSError, TypeError, AttributeError):
-        return True  # cannot tell: keep it out of the fast run
-    return any(call in source for call in BLENDER_CALLS)
+        return _blender_log.stat().st_size
+    except (AttributeError, OSError):
+        return 0
+
+
+def _blender_events(since: int) -> list[str]:
+    """The hook's events ("start", "refused", "job") logged since offset ``since``."""
+    try:
+        with open(_blender_log, "rb") as f:
+            f.seek(since)
+            return [line.split()[-1].decode() for line in f.read().splitlines() if line.strip()]
+    except (TypeError, OSError):
+        return []
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.get_closest_marker("blender") is None and starts_blender(item):
+        explicit = item.get_closest_marker("blender") is not None
+        via_fixture = bool(BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())))
+        item.stash[_EXPLICIT], item.stash[_VIA_FIXTURE] = explicit, via_fixture
+        if via_fixture and not explicit:
             item.add_marker(pytest.mark.blender)
 
 
-@pytest.fixture(autouse=True)
-def _no_blender_unless_marked(request, monkeypatch):
-    if request.node.get_closest_marker("blender") is None:
-        monkeypatch.setenv("SHAPENETCOCO_NO_BLENDER", "1")
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    item.stash[_LOG_AT] = _log_size()
+    item.stash[_PASSED] = True
+    if item.get_closest_marker("blender") is None:  # before any fixture: session ones included
+        os.environ[NO_BLENDER] = "1"
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+    before = _log_size()
+    result = yield
+    if fixturedef.argname in BLENDER_FIXTURES and not _blender_events(before):
+        raise AssertionError(f"fixture {fixturedef.argname!r} is in BLENDER_FIXTURES (tests/conftest.py) "
+                             "but started no Blender worker: remove it there, so that its tests run "
+                             'in pytest -m "not blender"')
+    return result
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    report = yield
+    if call.when in ("setup", "call") and not report.passed:
+        item.stash[_PASSED] = False
+    if call.when == "teardown":
+        if _outer_no_blender is None:
+            os.environ.pop(NO_BLENDER, None)
+        else:
+            os.environ[NO_BLENDER] = _outer_no_blender
+        events = _blender_events(item.stash.get(_LOG_AT, _log_size()))
+        problem = None
+        if item.get_closest_marker("blender") is None and events:
+            problem = (f"this test used Blender ({', '.join(sorted(set(events)))} of a worker, in the test or "
+                       "a process it started) but is not marked: mark it with @pytest.mark.blender")
+        elif (item.stash.get(_EXPLICIT, False) and not item.stash.get(_VIA_FIXTURE, False)
+              and item.stash.get(_PASSED, False) and not events):
+            problem = ("this test is marked blender but started no Blender worker (neither it nor a process "
+                       "it started ran one): remove its @pytest.mark.blender (or take it out of its module's "
+                       "pytestmark), so that it runs in pytest -m \"not blender\"")
+        if problem and report.passed:
+            report.outcome = "failed"
+            report.longrepr = problem
+    return report

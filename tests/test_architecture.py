@@ -1,6 +1,9 @@
 """The layout rules of the package, checked on its source (no Blender, no imports run).
 
 - no import cycle inside ``shapenetcoco/`` (imports inside functions count too);
+- the layers of docs/architecture.md: a module imports only its own package and packages
+  on lower layers, so no two packages import each other;
+- the Blender worker imports only the job schema and the EXR reader of the package;
 - only ``shapenetcoco/model/`` and the CLI import the optional reference model;
 - the package never imports bpy; Blender code lives in ``blender_scripts/``;
 - no module over 500 lines unless its docstring says why ("long because").
@@ -9,6 +12,7 @@
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -81,6 +85,86 @@ def test_the_walk_sees_imports():
     assert "shapenetcoco.dataset.contract" in edges["shapenetcoco.pipeline.composite"]
     assert "shapenetcoco.pipeline.build" in edges["shapenetcoco.pipeline.executors"]
     assert "shapenetcoco.geometry.dlt" in edges["shapenetcoco.verify.geometry"]
+    assert "shapenetcoco.dataset.out" in edges["shapenetcoco.dataset.merge"]
+
+
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+
+
+def layers() -> dict[str, int]:
+    """unit -> layer, from the table under docs/architecture.md's "## Layers" heading; a unit
+    is a package of ``shapenetcoco/`` or a module directly in it (``__init__``: the package's own)."""
+    text = ARCHITECTURE.read_text().split("## Layers", 1)[1].split("\n## ", 1)[0]
+    table = {}
+    for line in text.splitlines():
+        row = re.match(r"^\|\s*(\d+)\s*\|(.*)\|\s*$", line)
+        if row:
+            for unit in re.findall(r"`([^`]+)`", row.group(2)):
+                table[unit] = int(row.group(1))
+    return table
+
+
+def unit_of(module: str) -> str:
+    parts = module.split(".")
+    return "__init__" if len(parts) == 1 else parts[1]
+
+
+def test_every_unit_has_a_layer():
+    table = layers()
+    assert len(table) >= 10, table  # the table was read
+    units = {unit_of(m) for m in modules()}
+    assert units - set(table) == set(), f"not in docs/architecture.md's Layers table: {sorted(units - set(table))}"
+    assert set(table) - units == set(), f"in the Layers table but not in the package: {sorted(set(table) - units)}"
+
+
+def test_imports_only_run_down_the_layers():
+    table = layers()
+    wrong = sorted(f"{a} (layer {table[unit_of(a)]}) imports {b} (layer {table[unit_of(b)]})"
+                   for a, targets in graph().items() for b in targets
+                   if unit_of(a) != unit_of(b) and table[unit_of(b)] >= table[unit_of(a)])
+    assert not wrong, "imports that do not run down the layers of docs/architecture.md:\n" + "\n".join(wrong)
+
+
+def test_no_two_packages_import_each_other():
+    """Between packages, in either direction and through any module."""
+    edges: dict[str, set[str]] = {}
+    for a, targets in graph().items():
+        for b in targets:
+            if unit_of(a) != unit_of(b):
+                edges.setdefault(unit_of(a), set()).add(unit_of(b))
+
+    def reaches(start: str, goal: str) -> bool:
+        seen, todo = set(), [start]
+        while todo:
+            node = todo.pop()
+            for nxt in edges.get(node, ()):
+                if nxt == goal:
+                    return True
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return False
+
+    assert edges, "no edges between packages: the walk is broken"
+    loops = sorted((a, b) for a in edges for b in edges[a] if reaches(b, a))
+    assert not loops, f"packages that import each other: {loops}"
+
+
+def test_the_worker_imports_only_the_job_and_the_exr_reader():
+    """blender_scripts/ runs inside Blender: it may import the job schema and the EXR reader
+    (standard library, numpy, OpenEXR), nothing else of the package."""
+    allowed = {"shapenetcoco.pipeline.job", "shapenetcoco.dataset.exr"}
+    found = set()
+    for path in (ROOT / "blender_scripts").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("shapenetcoco"):
+                found.add(node.module)
+            elif isinstance(node, ast.Import):
+                found |= {a.name for a in node.names if a.name.startswith("shapenetcoco")}
+    assert found, "the worker imports nothing of the package: the walk is broken"
+    assert found <= allowed, f"blender_scripts imports {sorted(found - allowed)}"
+    for module in allowed:  # and those import nothing else of the package but errors
+        assert graph()[module] <= {"shapenetcoco.errors"}, (module, graph()[module])
 
 
 def test_only_model_and_cli_import_the_model():

@@ -319,7 +319,7 @@ def test_failures_jsonl_is_always_written(tmp_path):
     run = RunSettings(out=out, progress=False)
 
     def once(todo):
-        gen = Generator(out, settings, todo, {i.key: "train" for i in items}, None, progress=False)
+        gen = Generator(out, settings, todo, {i.key: "train" for i in items}, progress=False)
         gen.prepare_out()
         return gen.run(FailingExecutor(), run)
 
@@ -368,7 +368,7 @@ def test_split_file_and_mesh_paths_are_recorded_as_given(tmp_path, monkeypatch):
     (tmp_path / "meshes" / "a").mkdir(parents=True)
     (tmp_path / "meshes" / "a" / "model.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     (tmp_path / "lists.txt").write_text("train a\n")
-    items, _, source = find_items(None, "./meshes", "chairs", "", None, 0, "z", "+x")
+    items, _, source = find_items(None, "./meshes", "chairs", "", None, 0, up="z", front="+x")
     assert source == {"kind": "meshes", "root": "meshes", "category": "chairs", "up": "z", "front": "+x"}
     (item,) = items
     assert item.path == tmp_path / "meshes" / "a" / "model.obj" and item.asset_root == tmp_path / "meshes"

@@ -23,7 +23,7 @@ from shapenetcoco.meshes import prepare
 from shapenetcoco import options
 from shapenetcoco.pipeline import plan
 from shapenetcoco.dataset.exr import read_channels
-from shapenetcoco.pipeline.job import JobError, check_job
+from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, JobError, check_job, raw_name
 from shapenetcoco.errors import ArgError
 from shapenetcoco.pipeline.blender import WorkerProcess
 from shapenetcoco.pipeline.settings import QUALITY
@@ -78,11 +78,11 @@ def test_cropped_renders_equal_the_whole_image(tmp_path, worker):
     assert timings["per_view"]["peel"] and all(t > 0 for t in timings["per_view"]["peel_last"])
     for view in job["views"]:
         i = view["index"]
-        a, b = read_channels(whole / f"rgb_{i:04d}.exr"), read_channels(box / f"rgb_{i:04d}.exr")
+        a, b = read_channels(whole / raw_name(RAW_RGB, i)), read_channels(box / raw_name(RAW_RGB, i))
         assert a["A"].shape == b["A"].shape == (H, W)
         for c in "RGBA":  # Cycles' samples do not depend on the border: the same pixels
             assert np.array_equal(a[c], b[c]), (i, c)
-        a, b = read_channels(whole / f"peel_{i:04d}.exr"), read_channels(box / f"peel_{i:04d}.exr")
+        a, b = read_channels(whole / raw_name(RAW_PEEL, i)), read_channels(box / raw_name(RAW_PEEL, i))
         mask = np.rint(a["hits.X"]) >= 1
         assert mask.sum() > 100
         assert np.array_equal(np.rint(a["hits.X"]), np.rint(b["hits.X"])), i  # nothing lost outside the box
@@ -102,7 +102,7 @@ def test_one_render_peel_equals_two_renders_for_many_hits(tmp_path, worker):
     assert len(timings["per_view"]["peel"]) == len(job["views"])
     for view in job["views"]:
         i = view["index"]
-        a, b = read_channels(two / f"peel_{i:04d}.exr"), read_channels(one / f"peel_{i:04d}.exr")
+        a, b = read_channels(two / raw_name(RAW_PEEL, i)), read_channels(one / raw_name(RAW_PEEL, i))
         hits = np.rint(a["hits.X"])
         mask = hits >= 1
         assert hits.max() == 12

@@ -82,7 +82,7 @@ def reprojection_rms(P: np.ndarray, x: np.ndarray, X: np.ndarray) -> float:
 
 
 def ransac_dlt(x: np.ndarray, X: np.ndarray, threshold: float = 2.0, iterations: int = 200,
-               seed: int = 0, sample: int = 8) -> tuple[np.ndarray, np.ndarray]:
+               *, seed: int = 0, sample: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """DLT robust to wrong correspondences (predicted maps): the most inliers (reprojection
     error < ``threshold`` px) over random ``sample``-point DLTs, refitted on them. Returns
     P and the inlier mask."""
@@ -171,7 +171,7 @@ def _refine(x, X, K, R, t, free_K: bool, scale_px: float):
     return Kp, Rp, tp, float(sol.cost)
 
 
-def refine(x: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, free_K: bool = True,
+def refine(x: np.ndarray, X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, *, free_K: bool = True,
            scale_px: float = 2.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Minimise the reprojection error (robust soft-L1, ``scale_px``) over R, t and, with
     ``free_K``, the five intrinsics (H&Z's gold standard after the DLT), from the given
@@ -210,7 +210,7 @@ def rotation_error_deg(R1: np.ndarray, R2: np.ndarray) -> float:
 
 
 def camera_from_map(nocs: np.ndarray, mask: np.ndarray, K: np.ndarray | None = None, robust: bool = False,
-                    refined: bool = True, threshold: float = 2.0, seed: int = 0) -> dict | None:
+                    *, refined: bool = True, threshold: float = 2.0, seed: int = 0) -> dict | None:
     """Camera from a (3, H, W) NOCS map and a (H, W) bool mask; None with < 8 pixels.
 
     The normalised DLT (``robust``: RANSAC, ``threshold`` px) decomposed into K, R, t, C

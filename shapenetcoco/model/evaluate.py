@@ -95,7 +95,7 @@ def chamfer_x100(pred: np.ndarray, ref: np.ndarray, max_points: int, seed: int) 
     return 100.0 * ch.chamfer(ch.prune(pred, max_points, seed), ref)
 
 
-def camera_errors(pred_nocs: np.ndarray, mask: np.ndarray, K, world_to_camera, nocs, seed=0) -> dict | None:
+def camera_errors(pred_nocs: np.ndarray, mask: np.ndarray, K, world_to_camera, nocs, *, seed=0) -> dict | None:
     """DLT camera of one view against the recorded one; None if too few pixels."""
     K = np.asarray(K, dtype=np.float64)
     est = dlt.camera_from_map(pred_nocs, mask, K=K, robust=ROBUST, seed=seed)

@@ -22,6 +22,17 @@ from pathlib import Path
 WORKER_SCRIPT = Path(str(resources.files("shapenetcoco.blender_scripts") / "worker.py"))
 
 
+def _note_for_tests(event: str) -> None:
+    """A test hook (tests/conftest.py, "the blender marker"): where SHAPENETCOCO_BLENDER_LOG names
+    a file, every worker start ("start", or "refused" under SHAPENETCOCO_NO_BLENDER) and every job
+    handed to a worker already running ("job") appends a line, so the suite sees which tests, or
+    their subprocesses, used Blender. Unset outside the tests: nothing is written."""
+    path = os.environ.get("SHAPENETCOCO_BLENDER_LOG")
+    if path:
+        with open(path, "a") as f:  # one short append per line: safe from many processes
+            f.write(f"{os.getpid()} {event}\n")
+
+
 class RenderError(RuntimeError):
     """A job the worker could not finish: error text, crash or timeout."""
 
@@ -40,6 +51,7 @@ class WorkerProcess:
         self._buffer = b""
 
     def start(self) -> None:
+        _note_for_tests("refused" if os.environ.get("SHAPENETCOCO_NO_BLENDER") else "start")
         if os.environ.get("SHAPENETCOCO_NO_BLENDER"):  # the test suite's guard of its blender marker
             raise RenderError("starting Blender is disabled (SHAPENETCOCO_NO_BLENDER is set; in the tests: "
                               "this test starts Blender, mark it with @pytest.mark.blender)")
@@ -69,6 +81,8 @@ class WorkerProcess:
     def run(self, job_path: Path, timeout: float) -> dict:
         if not self.alive():
             self.start()
+        else:
+            _note_for_tests("job")  # a job for a worker started earlier (a test's shared worker)
         assert self.proc and self.proc.stdin and self.proc.stdout
         try:
             self.proc.stdin.write((str(job_path) + "\n").encode())

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..dataset import contract, exr
 from ..geometry import cameras
-from ..dataset import contract
 from ..geometry.colour import linear_to_srgb
-from ..dataset import exr
+from .job import PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_PEEL, RAW_RGB, layer_pass, raw_name
 
 WHITE = contract.WHITE
 
@@ -39,30 +39,32 @@ def nocs_png(nocs: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def read_view(raw_dir: Path, index: int, layers: int) -> dict:
     """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count."""
-    peel = exr.read_channels(raw_dir / f"peel_{index:04d}.exr")
-    rgb = exr.read_channels(raw_dir / f"rgb_{index:04d}.exr")
-    needed = ["hits.X", "depth_0.X", "depth_last.X"] + [f"{n}.{c}" for n in ("nocs_0", "nocs_last", "albedo_last")
-                                                        for c in "RGB"]
+    peel = exr.read_channels(raw_dir / raw_name(RAW_PEEL, index))
+    rgb = exr.read_channels(raw_dir / raw_name(RAW_RGB, index))
+    first_nocs, first_depth = layer_pass("nocs", 0), layer_pass("depth", 0)
+    needed = [f"{PASS_HITS}.X", f"{first_depth}.X", f"{PASS_DEPTH_LAST}.X"] + [
+        f"{n}.{c}" for n in (first_nocs, PASS_NOCS_LAST, PASS_ALBEDO_LAST) for c in "RGB"]
     missing = [c for c in needed if c not in peel] + [c for c in "RGBA" if c not in rgb]
     if missing:
         raise exr.ExrError(f"raw render of view {index} is incomplete (missing {', '.join(missing)}): "
                            "truncated file, full disk?")
-    hits = np.rint(peel["hits.X"]).astype(np.int32)
+    hits = np.rint(peel[f"{PASS_HITS}.X"]).astype(np.int32)
     mask = hits >= 1
     maps = {
         "hits": hits,
         "mask": mask,
-        "nocs_00": np.where(mask[..., None], contract.stack(peel, "nocs_0"), 0.0).astype(np.float32),
-        "depth_00": np.where(mask, peel["depth_0.X"], 0.0).astype(np.float32),
-        "nocs_01": np.where(mask[..., None], contract.stack(peel, "nocs_last"), 0.0).astype(np.float32),
-        "depth_01": np.where(mask, peel["depth_last.X"], 0.0).astype(np.float32),
-        "peel_01": np.where(mask[..., None], contract.stack(peel, "albedo_last"), 0.0).astype(np.float32),
+        "nocs_00": np.where(mask[..., None], contract.stack(peel, first_nocs), 0.0).astype(np.float32),
+        "depth_00": np.where(mask, peel[f"{first_depth}.X"], 0.0).astype(np.float32),
+        "nocs_01": np.where(mask[..., None], contract.stack(peel, PASS_NOCS_LAST), 0.0).astype(np.float32),
+        "depth_01": np.where(mask, peel[f"{PASS_DEPTH_LAST}.X"], 0.0).astype(np.float32),
+        "peel_01": np.where(mask[..., None], contract.stack(peel, PASS_ALBEDO_LAST), 0.0).astype(np.float32),
         "rgb": np.stack([rgb[c] for c in "RGB"], axis=-1),
         "alpha": rgb["A"],
     }
     for k in range(layers):
-        maps[f"nocs_k{k}"] = np.where((hits > k)[..., None], contract.stack(peel, f"nocs_{k}"), 0.0).astype(np.float32)
-        maps[f"depth_k{k}"] = np.where(hits > k, peel[f"depth_{k}.X"], 0.0).astype(np.float32)
+        maps[f"nocs_k{k}"] = np.where((hits > k)[..., None], contract.stack(peel, layer_pass("nocs", k)),
+                                      0.0).astype(np.float32)
+        maps[f"depth_k{k}"] = np.where(hits > k, peel[f"{layer_pass('depth', k)}.X"], 0.0).astype(np.float32)
     return maps
 
 
@@ -101,7 +103,7 @@ def save_png(path: Path, array: np.ndarray) -> None:
 
 
 def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
-               background: np.ndarray | None, half: bool = False, all_layers: bool = False) -> list[Path]:
+               background: np.ndarray | None, *, half: bool = False, all_layers: bool = False) -> list[Path]:
     """Write the ``contract.VIEW_FILES`` of one view into ``out_dir``; returns their paths."""
     index = view["index"]
     layers = int(job["render"]["layers"])

@@ -130,7 +130,7 @@ class Generator:
     """The driver of a run: prepares OUT, hands the instances to an executor, installs what
     comes back, and writes the manifest, splits and dataset.json."""
 
-    def __init__(self, out: Path, settings: RenderSettings, items: list[MeshItem], split_of: dict[str, str],
+    def __init__(self, out: Path, settings: RenderSettings, items: list[MeshItem], split_of: dict[str, str], *,
                  background=None, progress: bool = True, synsets: tuple[str, ...] = ()):
         self.out = Path(out)
         # every requested category gets a folder in every split, even an empty one (the original

@@ -22,6 +22,7 @@ from .blender import WorkerProcess
 from .settings import RunSettings
 from ..sources.items import MeshItem
 
+EXECUTORS = ("local", "ray")  # --executor
 OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 
 
@@ -29,7 +30,7 @@ class LocalExecutor:
     """``workers`` threads, each driving its own long-lived Blender process."""
 
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
-                 gpus: list[int] | None = None, pin: bool = True):
+                 gpus: list[int] | None = None, *, pin: bool = True):
         self.workers, self.threads, self.memory_limit_mb = workers, threads, memory_limit_mb
         self.pin_cores = pin_count(workers, threads) if pin else 0  # cores each worker claims; 0: unpinned
         self.log_dir, self.gpus = Path(log_dir), gpus or []
@@ -103,7 +104,7 @@ class RayExecutor:
     or a killed actor are retried (``max_task_retries``) on a restarted actor."""
 
     def __init__(self, address: str | None, workers: int | None, threads: int, memory_limit_mb: int | None,
-                 gpus_per_task: float = 0.0, retries: int = 3, device_auto: bool = False, pin: bool = True):
+                 *, gpus_per_task: float = 0.0, retries: int = 3, device_auto: bool = False, pin: bool = True):
         self.address, self.workers, self.threads = address, workers, threads
         self.memory_limit_mb, self.gpus_per_task, self.retries = memory_limit_mb, gpus_per_task, retries
         self.device_auto, self.pin = device_auto, pin

@@ -9,7 +9,8 @@ file fully determines the worker's outputs.
 Schema (version 1). "Mesh units" are the coordinates of the OBJ file, which
 are also Blender's world coordinates (the worker resets the importer's axis
 conversion). Keys marked *optional* may be left out; the worker then uses the
-default given.
+default given, from :data:`DEFAULTS` (the one table of them: :func:`with_defaults` fills a
+job with it before the worker reads it).
 
 ``version`` (int, required)
     ``JOB_VERSION``; any other value is refused.
@@ -33,38 +34,38 @@ default given.
     ``layers`` (int, 1..64): number of depth-peel layers written as
     ``nocs_k`` / ``depth_k`` (the last hit is written in any case).
     ``seed`` (int, 0..2**32-1): Cycles seed (the worker uses ``seed % 2**31``).
-    ``max_bounces`` (int, 0..1024, optional; worker default 4): Cycles total
+    ``max_bounces`` (int, 0..1024, optional, default 4): Cycles total
     bounces of the shaded render (diffuse and glossy are capped at 2,
     transmission at 4).
     ``denoise`` (``"fast"`` | ``"accurate"`` | ``"none"``, optional, default
-    ``"fast"``): OpenImageDenoise prefilter of the shaded render, or none.
+    "fast"): OpenImageDenoise prefilter of the shaded render, or none.
     ``denoise_quality`` (``"high"`` | ``"balanced"`` | ``"fast"``, optional, default
-    ``"high"``): OpenImageDenoise's quality mode.
+    "high"): OpenImageDenoise's quality mode.
     ``denoise_passes`` (``"albedo_normal"`` | ``"albedo"`` | ``"none"``, optional,
-    default ``"albedo_normal"``): the guide passes the denoiser reads besides the colour.
-    ``adaptive_threshold`` (number in [0, 1], optional, default 0): Cycles adaptive
+    default "albedo_normal"): the guide passes the denoiser reads besides the colour.
+    ``adaptive_threshold`` (number in [0, 1], optional, default 0.0): Cycles adaptive
     sampling's noise threshold (0: off, every pixel gets ``samples``);
-    ``adaptive_min_samples`` (int, 0..65536, optional, default 0: Cycles' automatic).
+    ``adaptive_min_samples`` (int, 0..65536, optional, default 0, Cycles' automatic).
     ``light_tree`` (bool, optional, default true): Cycles' light tree.
     ``sampling_pattern`` (``"tabulated_sobol"`` | ``"blue_noise"`` | ``"automatic"``,
-    optional, default ``"tabulated_sobol"``): Cycles' sampling pattern.
+    optional, default "tabulated_sobol"): Cycles' sampling pattern.
     ``environment_map`` (int, 16..8192, optional, default 512): width of the importance
     map of a panorama that lights the object (``views[].environment``).
     ``crop`` (bool, optional, default false): render (and denoise) only the pixels of
     the box the mesh's projected vertices span, grown by ``crop_margin`` (int pixels,
     0..4096, optional, default 8) for the shaded render and by 1 for the peel renders;
     the raw EXRs stay full size, zero outside the box.
-    ``engine`` (``"cycles"`` | ``"eevee"``, optional, default ``"cycles"``):
+    ``engine`` (``"cycles"`` | ``"eevee"``, optional, default "cycles"):
     engine of the shaded RGB; the peel maps always come from Cycles.
     ``device`` (``"cpu"`` | ``"cuda"`` | ``"optix"`` | ``"auto"``, optional,
-    default ``"cpu"``): Cycles device; ``auto`` tries OptiX, then CUDA, then
+    default "cpu"): Cycles device; ``auto`` tries OptiX, then CUDA, then
     the CPU; a named GPU kind that is absent fails the job.
     ``rgb`` (bool, optional, default true): render the shaded RGB
     (``rgb_<view>.exr``); false writes only the peel maps.
     ``peel`` (bool, optional, default true): render the peel maps
     (``peel_<view>.exr``); false writes only the shaded RGB (benchmarks).
     ``peel_mode`` (``"portal"`` | ``"two_pass"`` | ``"per_layer"``, optional, default
-    ``"portal"``): ``portal`` is the production peel (one render per view, the last
+    "portal"): ``portal`` is the production peel (one render per view, the last
     hit found by sending each ray back from a sphere around the scene,
     ``blender_scripts/peel.py``); ``two_pass`` the earlier one (a second render reads
     the hit count back through an image); ``per_layer`` the naive
@@ -72,8 +73,8 @@ default given.
     (``blender_scripts/baseline_peel.py``), same maps, much slower.
     ``clip_start`` (number > 0, mesh units): camera near clip.
     ``clip_end`` (number > clip_start, mesh units): camera far clip.
-``world`` (object, optional, default ``{}``): the constant world background.
-    ``color`` (3 numbers, linear RGB, optional, default ``[1, 1, 1]``).
+``world`` (object, optional, default {}): the constant world background.
+    ``color`` (3 numbers, linear RGB, optional, default [1.0, 1.0, 1.0]).
     ``strength`` (number >= 0, optional, default 0.5).
 ``views`` (non-empty list of objects, required), each:
     ``index`` (int, 0..10**8): view number; names the outputs
@@ -84,12 +85,12 @@ default given.
     ``world_to_camera`` (4x4 numbers, mesh units): rigid transform from the
     world to the OpenCV camera (x right, y down, z forward), last row
     ``0 0 0 1``.
-    ``lights`` (list, optional, default ``[]``): area lights of this view's
+    ``lights`` (list, optional, default []): area lights of this view's
     shaded render, each ``matrix_world`` (4x4 numbers: the Blender light
     object's transform in world coordinates, emitting along its local -z),
     ``energy`` (number >= 0, watts), ``size`` (number >= 0, mesh units: side of
     the square area light), ``color`` (3 numbers, linear RGB, optional,
-    default ``[1, 1, 1]``).
+    default [1.0, 1.0, 1.0]).
     ``environment`` (object, optional): light this view's shaded render with an
     equirectangular HDR panorama instead of the world colour: ``path`` (str: an EXR
     file, Blender's equirectangular convention), ``rotation`` (3x3 numbers: the
@@ -110,6 +111,7 @@ Unknown keys are ignored.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -124,6 +126,95 @@ PEEL_MODES = ("portal", "two_pass", "per_layer")
 DENOISE_QUALITIES = ("high", "balanced", "fast")
 DENOISE_PASSES = ("albedo_normal", "albedo", "none")
 SAMPLING_PATTERNS = ("tabulated_sobol", "blue_noise", "automatic")
+
+
+# ---------------------------------------------------------------- defaults
+#
+# The value of each optional key when a job leaves it out, as a JSON value: "render.<key>",
+# "world.<key>", "views[].<key>", "views[].lights[].<key>". The worker reads a job only
+# after :func:`with_defaults`; the driver's settings (``settings.RenderSettings``) take
+# their defaults for these keys from here too.
+
+DEFAULTS = {
+    "render.max_bounces": 4,
+    "render.denoise": "fast",
+    "render.denoise_quality": "high",
+    "render.denoise_passes": "albedo_normal",
+    "render.adaptive_threshold": 0.0,
+    "render.adaptive_min_samples": 0,
+    "render.light_tree": True,
+    "render.sampling_pattern": "tabulated_sobol",
+    "render.environment_map": 512,
+    "render.crop": False,
+    "render.crop_margin": 8,
+    "render.engine": "cycles",
+    "render.device": "cpu",
+    "render.rgb": True,
+    "render.peel": True,
+    "render.peel_mode": "portal",
+    "world": {},
+    "world.color": [1.0, 1.0, 1.0],
+    "world.strength": 0.5,
+    "views[].lights": [],
+    "views[].lights[].color": [1.0, 1.0, 1.0],
+}
+
+
+def default(key: str):
+    """A fresh copy of :data:`DEFAULTS` ``[key]`` (lists and dicts are not shared)."""
+    return json.loads(json.dumps(DEFAULTS[key]))
+
+
+def with_defaults(job: dict) -> dict:
+    """A copy of a checked job with every optional key present (:data:`DEFAULTS`)."""
+    job = json.loads(json.dumps(job))
+    render = job["render"]
+    for key in DEFAULTS:
+        if key.startswith("render."):
+            render.setdefault(key[len("render."):], default(key))
+    world = job.setdefault("world", default("world"))
+    for key in ("color", "strength"):
+        world.setdefault(key, default(f"world.{key}"))
+    for view in job["views"]:
+        for light in view.setdefault("lights", default("views[].lights")):
+            light.setdefault("color", default("views[].lights[].color"))
+    return job
+
+
+# ---------------------------------------------------------------- raw outputs
+#
+# What the worker writes into ``raw_dir`` and ``pipeline/composite.py`` reads back: per view
+# ``rgb_<4-digit index>.exr`` (RGBA, premultiplied linear, film transparent) and
+# ``peel_<4-digit index>.exr``, whose channel groups are the peel render's AOVs: a "VALUE"
+# AOV is one channel ``<name>.X``, a "COLOR" AOV three, ``<name>.R/G/B``.
+
+RAW_RGB = "rgb"
+RAW_PEEL = "peel"
+PASS_HITS = "hits"                # number of surfaces along the pixel's ray
+PASS_NOCS_LAST = "nocs_last"      # NOCS, view depth and albedo of the last hit
+PASS_DEPTH_LAST = "depth_last"
+PASS_ALBEDO_LAST = "albedo_last"
+
+
+def raw_name(kind: str, index: int) -> str:
+    """File name of view ``index``'s raw render of ``kind`` (:data:`RAW_RGB`, :data:`RAW_PEEL`)."""
+    return f"{kind}_{index:04d}.exr"
+
+
+def layer_pass(what: str, k: int) -> str:
+    """AOV name of peel layer ``k`` (0 = the first hit) of ``what``: nocs, depth or albedo."""
+    return f"{what}_{k}"
+
+
+def peel_passes(layers: int, albedo_layers: bool = False) -> list[tuple[str, str]]:
+    """(AOV name, "VALUE" | "COLOR") of a peel render with ``layers`` layers; ``albedo_layers``
+    adds each layer's albedo (the one-render peel fills the last hit from them where needed)."""
+    names = [(PASS_HITS, "VALUE"), (PASS_NOCS_LAST, "COLOR"), (PASS_DEPTH_LAST, "VALUE"), (PASS_ALBEDO_LAST, "COLOR")]
+    for k in range(layers):
+        names += [(layer_pass("nocs", k), "COLOR"), (layer_pass("depth", k), "VALUE")]
+        if albedo_layers:
+            names.append((layer_pass("albedo", k), "COLOR"))
+    return names
 
 
 class JobError(UserError, ValueError):
@@ -178,6 +269,11 @@ def _environment(where: str, env) -> None:
     _number(where + "strength", _get(env, "strength", where), 0)
 
 
+def _optional(render: dict, key: str):
+    """``render[key]``, or its default when the job leaves it out."""
+    return render.get(key, DEFAULTS[f"render.{key}"])
+
+
 def check_job(job) -> None:
     if not isinstance(job, dict):
         raise JobError("job: expected a JSON object")
@@ -195,27 +291,27 @@ def check_job(job) -> None:
     _number("render.samples", _get(render, "samples", "render."), 1, 65536, integer=True)
     _number("render.layers", _get(render, "layers", "render."), 1, 64, integer=True)
     _number("render.seed", _get(render, "seed", "render."), 0, 2**32 - 1, integer=True)
-    _number("render.max_bounces", render.get("max_bounces", 3), 0, 1024, integer=True)
-    if render.get("device", "cpu") not in DEVICES:
+    _number("render.max_bounces", _optional(render, "max_bounces"), 0, 1024, integer=True)
+    if _optional(render, "device") not in DEVICES:
         raise JobError(f"render.device: {render.get('device')!r} is not cpu, cuda, optix or auto")
-    if render.get("engine", "cycles") not in ENGINES:
+    if _optional(render, "engine") not in ENGINES:
         raise JobError(f"render.engine: {render.get('engine')!r} is not cycles or eevee")
-    if render.get("denoise", "fast") not in DENOISERS:
+    if _optional(render, "denoise") not in DENOISERS:
         raise JobError(f"render.denoise: {render.get('denoise')!r} is not fast, accurate or none")
     for key in ("rgb", "peel", "crop", "light_tree"):
-        if not isinstance(render.get(key, True), bool):
+        if not isinstance(_optional(render, key), bool):
             raise JobError(f"render.{key}: expected true or false, got {render.get(key)!r}")
     for key, choices in (("peel_mode", PEEL_MODES), ("denoise_quality", DENOISE_QUALITIES),
                          ("denoise_passes", DENOISE_PASSES), ("sampling_pattern", SAMPLING_PATTERNS)):
-        if render.get(key, choices[0]) not in choices:
+        if _optional(render, key) not in choices:
             raise JobError(f"render.{key}: {render.get(key)!r} is not {', '.join(choices[:-1])} or {choices[-1]}")
-    _number("render.crop_margin", render.get("crop_margin", 8), 0, 4096, integer=True)
-    _number("render.environment_map", render.get("environment_map", 512), 16, 8192, integer=True)
-    _number("render.adaptive_threshold", render.get("adaptive_threshold", 0), 0, 1)
-    _number("render.adaptive_min_samples", render.get("adaptive_min_samples", 0), 0, 65536, integer=True)
+    _number("render.crop_margin", _optional(render, "crop_margin"), 0, 4096, integer=True)
+    _number("render.environment_map", _optional(render, "environment_map"), 16, 8192, integer=True)
+    _number("render.adaptive_threshold", _optional(render, "adaptive_threshold"), 0, 1)
+    _number("render.adaptive_min_samples", _optional(render, "adaptive_min_samples"), 0, 65536, integer=True)
     near = _number("render.clip_start", _get(render, "clip_start", "render."), 1e-12)
     _number("render.clip_end", _get(render, "clip_end", "render."), near * (1 + 1e-9))
-    world = job.get("world", {})
+    world = job.get("world", DEFAULTS["world"])
     if not isinstance(world, dict):
         raise JobError("world: expected a JSON object")
     if "color" in world:
@@ -242,7 +338,7 @@ def check_job(job) -> None:
                     raise JobError(f"{where}world_to_camera: not a rigid transform")
         if T[3] != [0, 0, 0, 1]:
             raise JobError(f"{where}world_to_camera: last row must be 0 0 0 1")
-        lights = view.get("lights", [])
+        lights = view.get("lights", DEFAULTS["views[].lights"])
         if not isinstance(lights, list):
             raise JobError(f"{where}lights: expected a list")
         for m, light in enumerate(lights):

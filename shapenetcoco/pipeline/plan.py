@@ -55,7 +55,7 @@ def environment(background, spec: dict, world_to_camera: np.ndarray) -> dict:
 
 
 def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,
-              background=None, device: str = "cpu") -> tuple[dict, list[dict], list]:
+              background=None, *, device: str = "cpu") -> tuple[dict, list[dict], list]:
     """The job of one instance, per-view metadata, and per-view background images.
 
     Returns (job, views_meta, backgrounds) where views_meta[i] holds the

@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from ..geometry.cameras import Intrinsics
+from .defaults import GENERATE
+from .job import DEFAULTS
 
 Range = tuple[float, float]
 LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs panorama backgrounds
@@ -59,19 +61,19 @@ class RenderSettings:
     world: dict                  # {"color": [r, g, b], "strength": s} of the world shader
     light_variation: float       # sigma of the lights' random direction and log-energy
     lights: tuple[dict, ...]     # camera-relative area lights: direction, energy, size, distance
-    denoise_quality: str = "high"       # OpenImageDenoise quality: high | balanced | fast
-    denoise_passes: str = "albedo_normal"  # denoiser guides: albedo_normal | albedo | none
-    adaptive_threshold: float = 0.0     # Cycles adaptive sampling noise threshold (0: off)
-    crop: bool = False                  # render only the object's projected box (+ margin), full-size output
-    sampling_pattern: str = "tabulated_sobol"  # Cycles sampling pattern: tabulated_sobol | blue_noise
-    light_tree: bool = True             # Cycles light tree (one panorama alone gains nothing from it)
-    environment_map: int = 512          # importance map width of a panorama that lights the object
-    quality: str = "default"            # --quality level applied over the preset (QUALITY)
+    denoise_quality: str = DEFAULTS["render.denoise_quality"]  # OpenImageDenoise quality: high | balanced | fast
+    denoise_passes: str = DEFAULTS["render.denoise_passes"]  # denoiser guides: albedo_normal | albedo | none
+    adaptive_threshold: float = DEFAULTS["render.adaptive_threshold"]  # Cycles adaptive sampling noise threshold (0: off)
+    crop: bool = DEFAULTS["render.crop"]  # render only the object's projected box (+ margin), full-size output
+    sampling_pattern: str = DEFAULTS["render.sampling_pattern"]  # Cycles sampling pattern: tabulated_sobol | blue_noise
+    light_tree: bool = DEFAULTS["render.light_tree"]  # Cycles light tree (one panorama alone gains nothing from it)
+    environment_map: int = DEFAULTS["render.environment_map"]  # importance map width of a panorama that lights the object
+    quality: str = GENERATE["quality"]  # --quality level applied over the preset (QUALITY)
     background: dict = field(default_factory=lambda: {"kind": "white"})  # the source, described
-    seed: int = 0                # seed of every random choice
+    seed: int = GENERATE["seed"]  # seed of every random choice
     half: bool = False           # half floats in Layers.exr
-    engine: str = "cycles"       # renderer of the RGB images: cycles | eevee
-    lighting: str = "auto"       # auto | camera (the camera-relative lights) | environment (the panorama)
+    engine: str = DEFAULTS["render.engine"]  # renderer of the RGB images: cycles | eevee
+    lighting: str = GENERATE["lighting"]  # auto | camera (the camera-relative lights) | environment (the panorama)
     source: dict = field(default_factory=lambda: {"kind": "procedural"})  # where the meshes come from
     split: dict = field(default_factory=dict)   # how instances were assigned to splits
 
@@ -119,11 +121,11 @@ class RunSettings:
     workers: int = 1                  # Blender processes (local) or actors (Ray; 0: one per cluster CPU)
     threads: int = 1                  # Cycles threads per worker
     pin: bool = True                  # pin local workers to cores of their own when they fit
-    timeout: float = 900.0            # seconds per instance's Blender phase
+    timeout: float = GENERATE["timeout"]  # seconds per instance's Blender phase
     memory_limit_mb: int | None = None  # address-space cap per worker
-    device: str = "cpu"               # cpu | cuda | optix | auto
+    device: str = GENERATE["device"]  # cpu | cuda | optix | auto
     gpus: tuple = ()                  # GPU names/indices, one per local worker in turn
-    executor: str = "local"           # local | ray
+    executor: str = GENERATE["executor"]  # local | ray
     ray_address: str | None = None
     shard: tuple[int, int] | None = None  # (index, count) of --shard I/N
     progress: bool = True

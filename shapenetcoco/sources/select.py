@@ -1,7 +1,7 @@
 """Source selection: which instances a run renders, on which backgrounds, in which split.
 
-``select(...)`` turns the source options of ``generate`` into a :class:`Selection`;
-every error is an ``options.ArgError`` naming the option.
+``select(SourceOptions(...), ...)`` turns the source options of ``generate`` into a
+:class:`Selection`; every error is an ``errors.ArgError`` naming the option.
 """
 
 from __future__ import annotations
@@ -11,13 +11,29 @@ import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import catalog
 from ..dataset import splits
 from ..errors import ArgError
-from . import meshfolder, shapenet
+from . import catalog, meshfolder, shapenet
 from .items import MeshItem, orientation
 
 BUILTIN_BACKGROUNDS = ("panoramas", "skimage", "white")
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """Where ``generate`` takes its meshes from, as given on the command line."""
+
+    shapenet: object = None           # --shapenet: None, one path, or its [CATEGORIES=]DIR values
+    meshes: str | Path | None = None  # --meshes DIR
+    bop: str | Path | None = None     # --bop DIR
+    per_object: bool = False          # --per-object (with --bop)
+    category: str | None = None       # --category of --meshes / --bop
+    categories: str = ""              # --categories (names, aliases or synsets, comma-separated)
+    categories_file: str | Path | None = None  # --categories-file
+    limit: int | None = None          # --limit per category
+    seed: int = 0                     # --seed (the embedded default's model ids)
+    up: str | None = None             # --up, --front: the --meshes / --bop files' axes
+    front: str | None = None
 
 
 @dataclass
@@ -205,7 +221,7 @@ def bop_source(bop_dir, category, extra, per_object: bool, limit, orient) -> tup
                                "units": bop.UNITS, **fields, "up": orient[0], "front": orient[1]}
 
 
-def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=None,
+def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, *, up=None,
                front=None, categories_file=None, bop_dir=None, per_object=False) -> tuple[list, list, dict]:
     """(items, categories, source description) of ``--shapenet``, ``--meshes``, ``--bop`` or the
     embedded default.
@@ -269,7 +285,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up=Non
                            f"use --shapenet or --meshes for {cat.name}")
     from . import procedural
 
-    n = limit if limit is not None else 4
+    n = limit if limit is not None else procedural.DEFAULT_INSTANCES
     for cat in cats:
         for index in range(n):
             items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
@@ -356,13 +372,16 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
     return items, split_of, desc, warnings
 
 
-def select(shapenet_dir, mesh_dir, category, categories, limit, seed, backgrounds, coco_annotations,
-           split_text, split_file, up=None, front=None, categories_file=None, bop_dir=None,
-           per_object=False) -> Selection:
-    """Everything ``generate`` renders, checked, in the order of the options' errors."""
+def select(source: SourceOptions, *, backgrounds: str, coco_annotations=None, split_text: str,
+           split_file=None) -> Selection:
+    """Everything ``generate`` renders, checked, in the order of the options' errors:
+    ``source``'s items, the ``backgrounds`` kind or folder (photos showing the categories of
+    ``coco_annotations`` left out), the ``--split`` fractions or the ``--split-file``."""
     parse_fractions(split_text)  # before scanning a large source tree
-    items, cats, source = find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, up, front,
-                                     categories_file, bop_dir, per_object)
+    items, cats, source = find_items(source.shapenet, source.meshes, source.category, source.categories,
+                                     source.limit, source.seed, up=source.up, front=source.front,
+                                     categories_file=source.categories_file, bop_dir=source.bop,
+                                     per_object=source.per_object)
     background = open_backgrounds(backgrounds, coco_annotations, cats)
     items, split_of, split, warnings = assign_splits(items, split_text, split_file)
     return Selection(items, cats, split_of, background, source, split, warnings)

@@ -67,7 +67,7 @@ def _check_one(args):
 
 
 def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = True,
-           tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False) -> Report:
+           *, tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False) -> Report:
     """Check dataset ``out``; ``strict``: notes and skipped checks fail the report too."""
     from tqdm import tqdm
 

@@ -143,7 +143,7 @@ CHAMFER = "Chamfer to the mesh"  # the skip's name in the summary line
 
 
 def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats, mesh_root,
-                       mesh: InstanceMesh | None = None) -> None:
+                       *, mesh: InstanceMesh | None = None) -> None:
     """The union of both layers over the views against the mesh surface.
 
     Judged: ``chamfer_to_mesh_x100``, the one-way Chamfer x100 from the union to the mesh

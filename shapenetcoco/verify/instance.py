@@ -142,7 +142,7 @@ def _check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Toler
 
 
 def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
-               skip=lambda check, reason: None, mesh: InstanceMesh | None = None) -> dict | None:
+               skip=lambda check, reason: None, *, mesh: InstanceMesh | None = None) -> dict | None:
     """Content and camera checks of one view; returns its maps for the geometry checks.
 
     ``mesh``: the instance's mesh, used where Color_00 differs from the background beyond
@@ -282,7 +282,7 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
 
 
 def check_color(color, mask, camera, out, record, name, bad, skip=lambda check, reason: None,
-                tol: Tolerances = Tolerances(), mesh: InstanceMesh | None = None, K=None, w2c=None) -> None:
+                *, tol: Tolerances = Tolerances(), mesh: InstanceMesh | None = None, K=None, w2c=None) -> None:
     """Color_00 is the recorded background (white, or the photo) wherever no geometry reaches.
 
     The antialiased RGB sees any geometry within the pixel filter's reach of a pixel centre

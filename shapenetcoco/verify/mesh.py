@@ -172,7 +172,7 @@ class InstanceMesh:
 
 
 def edge_footprint(vertices: np.ndarray, edges: np.ndarray, K: np.ndarray, w2c: np.ndarray,
-                   shape: tuple[int, int], chunk: int = 200_000) -> np.ndarray:
+                   shape: tuple[int, int], *, chunk: int = 200_000) -> np.ndarray:
     """(H, W) bool: pixels whose RGB filter footprint a projected mesh edge may touch.
 
     Geometry that reaches a pixel's footprint without covering its centre has an edge

@@ -48,7 +48,7 @@ def line_height(size: int = 14) -> int:
 
 
 def draw_lines(draw: ImageDraw.ImageDraw, xy: tuple[int, int], lines: list, size: int = 14,
-               fill=INK, spacing: int = 2) -> tuple[int, int, int, int]:
+               *, fill=INK, spacing: int = 2) -> tuple[int, int, int, int]:
     """Draw text lines top-down from ``xy``; an item may be ``(text, size, colour)``. Returns the box."""
     x, y = xy
     width = 0
@@ -130,7 +130,7 @@ def resize_map(values: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def vertical_scale_bar(canvas: Image.Image, box: tuple[int, int, int, int], lo: float, hi: float,
-                       size: int = 12, fmt: str = "{:.2f}") -> None:
+                       size: int = 12, *, fmt: str = "{:.2f}") -> None:
     """A viridis bar in the left part of ``box`` (bottom = lo, top = hi) with lo / hi labels beside it."""
     x0, y0, x1, y1 = box
     bar_w = 10
@@ -150,7 +150,7 @@ def scale_bar_width(size: int = 12, sample: str = "00.00") -> int:
 
 
 def histogram(values: np.ndarray, size: tuple[int, int], title: str, xlabel: str,
-              bins: int = 20, percent: bool = True, font_size: int = 13) -> Image.Image:
+              *, bins: int = 20, percent: bool = True, font_size: int = 13) -> Image.Image:
     """A bar histogram of ``values`` (fractions when ``percent``) as a ``size`` = (w, h) RGB image."""
     w, h = size
     img = Image.new("RGB", size, BACKGROUND)

@@ -142,7 +142,7 @@ def voxel_ids(xyz: np.ndarray, resolution: int = 64) -> np.ndarray:
 
 
 def completeness(reference: np.ndarray, xyz: np.ndarray, threshold: float = 0.01, sample: int = 20_000,
-                 max_tree: int = 200_000, seed: int = 0) -> float:
+                 *, max_tree: int = 200_000, seed: int = 0) -> float:
     """Share of the (n, 3) ``reference`` points within ``threshold`` of the (m, 3) ``xyz`` points.
 
     Estimated on a seeded random sample of ``sample`` reference points against at most

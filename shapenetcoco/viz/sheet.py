@@ -131,7 +131,7 @@ def _header_height() -> int:
 
 
 def contact_sheet(instance: Instance, rows: list[int] | None = None, tile_width: int = 192,
-                  max_points: int = 300_000, seed: int = 0, cloud_size: int | None = None):
+                  max_points: int = 300_000, *, seed: int = 0, cloud_size: int | None = None):
     """Contact sheet of an instance: one row per view in ``rows`` (default all), then the
     union point cloud of the first n views from three fixed viewpoints.
 
@@ -312,7 +312,7 @@ def ellipsize(text: str, width: int, size: int) -> str:
 
 
 def dataset_grid(dataset: Dataset, n: int = 16, seed: int = 0, tile_width: int = 128,
-                 coverage_instances: int = 100, columns: int = 4):
+                 *, coverage_instances: int = 100, columns: int = 4):
     """A grid of ``n`` random instances (seeded; RGB | NOCS 00 | X-NOCS 01 of one random view each),
     counts per split and category, and a histogram of object pixel coverage per view.
 

@@ -158,7 +158,7 @@ def _footprint(d: np.ndarray, du: np.ndarray, dv: np.ndarray, pano_w: int, pano_
 
 def project_panorama(pano: np.ndarray, fx: float, fy: float, cx: float, cy: float,
                      width: int, height: int, R: np.ndarray,
-                     max_supersample: int = MAX_SUPERSAMPLE) -> np.ndarray:
+                     *, max_supersample: int = MAX_SUPERSAMPLE) -> np.ndarray:
     """What a pinhole camera sees of an equirectangular panorama.
 
     Parameters

@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 PROCEDURAL_CATEGORIES = ("cars", "chairs", "airplanes")
+DEFAULT_INSTANCES = 4  # instances per category of the embedded default without --limit
 
 
 def _key(category: str, index: int, seed: int) -> str:
