@@ -19,16 +19,15 @@ if str(ROOT) not in sys.path:
 from shapenetcoco.meshes import prepare  # noqa: E402
 from shapenetcoco import options  # noqa: E402
 from shapenetcoco.pipeline import plan  # noqa: E402
+from shapenetcoco.pipeline.job import DEFAULTS as job_defaults  # noqa: E402
 from shapenetcoco.pipeline.settings import RenderSettings  # noqa: E402
 from shapenetcoco.sources.items import MeshItem  # noqa: E402
 
 BEFORE = {"samples": 16, "denoise": "fast", "denoise_quality": "high", "denoise_passes": "albedo_normal",
           "max_bounces": 3, "adaptive_threshold": 0.0, "light_tree": True, "crop": False,
           "sampling_pattern": "tabulated_sobol", "environment_map": 512, "peel_mode": "two_pass"}
-# the worker's value of a render key the job leaves out (jobschema.py)
-WORKER_DEFAULTS = {"sampling_pattern": "tabulated_sobol", "light_tree": True, "environment_map": 512,
-                   "denoise_quality": "high", "denoise_passes": "albedo_normal", "adaptive_threshold": 0.0,
-                   "crop": False}
+# the worker's value of a render key the job leaves out
+WORKER_DEFAULTS = {k[len("render."):]: v for k, v in job_defaults.items() if k.startswith("render.")}
 CATEGORIES = ("cars", "chairs", "airplanes")
 SYNSETS = {"cars": "02958343", "chairs": "03001627", "airplanes": "02691156"}
 

@@ -161,25 +161,33 @@ def instances(out: Path) -> list[dict]:
 # No test's source is read. The marker is checked both ways as the tests run, through the
 # worker client's test hook (`_note_for_tests` in shapenetcoco/pipeline/blender.py): each
 # worker start (or refused start) and each job for a running worker, in this process or in any
-# subprocess (the CLI, Ray's actors), appends a line to the file SHAPENETCOCO_BLENDER_LOG names.
+# process started with its environment (the CLI's), appends a line to the file that
+# SHAPENETCOCO_BLENDER_LOG names (a temporary file per pytest run).
 #   - an unmarked test runs with SHAPENETCOCO_NO_BLENDER=1 (set before its fixtures): a worker
 #     start raises a RenderError that names the marker, and a test that used Blender anyway
 #     (one that expected a failed instance, say) errors at teardown;
-#   - a test marked explicitly, not through a fixture, that passes without a worker starting
-#     or taking a job errors at teardown, asking to remove the marker; so does the test whose
-#     setup made a BLENDER_FIXTURES fixture that started none.
-# To re-check which marked tests start Blender: `SHAPENETCOCO_NO_BLENDER=1 pytest -m blender`
-# refuses every start; the tests that still pass, and that the hook logs nothing for, do not.
+#   - a test marked explicitly that uses no BLENDER_FIXTURES fixture (getfixturevalue's count)
+#     and passes without a worker starting or taking a job errors at teardown, asking to remove
+#     the marker; so does the test whose setup made a BLENDER_FIXTURES fixture that started none.
+# To re-check every marked test quickly: `SHAPENETCOCO_NO_BLENDER=1 pytest -m blender` refuses
+# every start; the Blender tests then fail on the refusal, and a marked test or listed fixture
+# that never tried to start a worker errors as above.
 # Blender run outside WorkerProcess (`blender_scripts/devices.py`, the CLI's --device probe) is
 # not seen by the hook.
 
-BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "real_meshes", "offset_dataset", "plain", "coco",
-                    "tiny", "outputs"}
+# fixtures whose setup starts Blender (their users are Blender tests): procedural_dataset and
+# real_dataset here; in the modules test_original_compat (offset_dataset), test_preview (plain,
+# coco), test_model (tiny), test_reference_output (outputs),
+# test_verify (clean), test_scale (single), test_speed_quality (worker), test_cli_rough_edges
+# (oriented), faults/test_hostile_inputs (hostile), faults/test_kills (uninterrupted),
+# faults/test_texture_paths (rendered). real_meshes only unpacks meshes: not one of them.
+BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "offset_dataset", "plain", "coco", "tiny", "outputs",
+                    "clean", "single", "worker", "oriented", "hostile", "uninterrupted", "rendered"}
 NO_BLENDER, BLENDER_LOG = "SHAPENETCOCO_NO_BLENDER", "SHAPENETCOCO_BLENDER_LOG"
-_EXPLICIT = pytest.StashKey[bool]()  # marked by its own, its class's or its module's marker
-_VIA_FIXTURE = pytest.StashKey[bool]()
+_EXPLICIT = pytest.StashKey[bool]()  # marked by its own, its param's, its class's or its module's marker
 _LOG_AT = pytest.StashKey[int]()  # size of the log when the test's setup began
 _PASSED = pytest.StashKey[bool]()  # setup and call passed (not skipped)
+_USED = pytest.StashKey[frozenset]()  # the fixtures it used, getfixturevalue's included
 _blender_log: Path | None = None
 _outer_no_blender: str | None = None
 
@@ -220,10 +228,8 @@ def _blender_events(since: int) -> list[str]:
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        explicit = item.get_closest_marker("blender") is not None
-        via_fixture = bool(BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())))
-        item.stash[_EXPLICIT], item.stash[_VIA_FIXTURE] = explicit, via_fixture
-        if via_fixture and not explicit:
+        item.stash[_EXPLICIT] = item.get_closest_marker("blender") is not None
+        if not item.stash[_EXPLICIT] and BLENDER_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.blender)
 
 
@@ -233,6 +239,13 @@ def pytest_runtest_setup(item):
     item.stash[_PASSED] = True
     if item.get_closest_marker("blender") is None:  # before any fixture: session ones included
         os.environ[NO_BLENDER] = "1"
+
+
+@pytest.fixture(autouse=True)
+def _fixtures_used(request):
+    """Notes the fixtures the test used, those it asked for with request.getfixturevalue too."""
+    yield
+    request.node.stash[_USED] = frozenset(request.fixturenames)
 
 
 @pytest.hookimpl(wrapper=True)
@@ -259,10 +272,12 @@ def pytest_runtest_makereport(item, call):
         events = _blender_events(item.stash.get(_LOG_AT, _log_size()))
         problem = None
         if item.get_closest_marker("blender") is None and events:
-            problem = (f"this test used Blender ({', '.join(sorted(set(events)))} of a worker, in the test or "
-                       "a process it started) but is not marked: mark it with @pytest.mark.blender")
-        elif (item.stash.get(_EXPLICIT, False) and not item.stash.get(_VIA_FIXTURE, False)
-              and item.stash.get(_PASSED, False) and not events):
+            what = {"start": "started a Blender worker", "refused": "tried to start a Blender worker",
+                    "job": "gave a Blender worker a job"}
+            problem = (f"this test {' and '.join(what[e] for e in sorted(set(events)) if e in what) or 'used Blender'}"
+                       " (itself or in a process it started) but is not marked: mark it with @pytest.mark.blender")
+        elif (item.stash.get(_EXPLICIT, False) and item.stash.get(_PASSED, False) and not events
+              and not BLENDER_FIXTURES & item.stash.get(_USED, frozenset(item.fixturenames))):
             problem = ("this test is marked blender but started no Blender worker (neither it nor a process "
                        "it started ran one): remove its @pytest.mark.blender (or take it out of its module's "
                        "pytestmark), so that it runs in pytest -m \"not blender\"")

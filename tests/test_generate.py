@@ -107,6 +107,7 @@ def _parent(pid: str) -> int:
         return -1
 
 
+@pytest.mark.blender
 def test_resume_after_kill_matches_uninterrupted(tmp_path):
     args = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "11", *SMALL]
     full = tmp_path / "full"
@@ -140,6 +141,7 @@ def test_resume_after_kill_matches_uninterrupted(tmp_path):
     assert not (killed / ".partial").exists()
 
 
+@pytest.mark.blender
 def test_broken_meshes_fail_alone(tmp_path, real_meshes):
     folder = tmp_path / "meshes"
     folder.mkdir()
@@ -185,6 +187,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
     assert not (tmp_path / "out" / "manifest.jsonl").exists()
 
 
+@pytest.mark.blender
 def test_shapenet_layouts(tmp_path, real_meshes):
     """v1 and v2 folder layouts are found; ids are the model folders."""
     root = tmp_path / "ShapeNetCore"
@@ -199,6 +202,7 @@ def test_shapenet_layouts(tmp_path, real_meshes):
     assert json.loads((out / "dataset.json").read_text())["config"]["source"]["version"] == "mixed"
 
 
+@pytest.mark.blender
 def test_shapenet_roots_per_category(tmp_path, real_meshes):
     """--shapenet CATEGORIES=DIR twice: chairs from a v1 tree, cars from a v2 tree; each instance
     records its root and version, dataset.json both roots."""
@@ -272,6 +276,7 @@ def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
         f"shapenetcoco generate: error: --shapenet: cars is mapped twice ('cars={root}' and 'car={root}')"]
 
 
+@pytest.mark.blender
 def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     """The shaded render's alpha is the peel mask, away from antialiased edge pixels."""
     from shapenetcoco.meshes import prepare
@@ -294,6 +299,7 @@ def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
         assert ((alpha > 0.5) == mask).mean() > 0.98
 
 
+@pytest.mark.blender
 def test_timeout_is_a_failure_not_a_hang(tmp_path, real_meshes):
     out = tmp_path / "out"
     result = run_cli("generate", out, "--meshes", real_meshes / "children_chair", "--category", "chairs",
@@ -304,6 +310,7 @@ def test_timeout_is_a_failure_not_a_hang(tmp_path, real_meshes):
     assert not instances(out) and not (out / ".partial").exists()
 
 
+@pytest.mark.blender
 def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     """PLY, OFF, STL and GLB are converted and rendered; unreadable photos are skipped, recorded."""
     import trimesh
@@ -336,6 +343,7 @@ def test_mesh_formats_and_bad_photos(tmp_path, real_meshes):
     assert printed and f"{len(printed)} warning(s) above" in result.stderr
 
 
+@pytest.mark.blender
 def test_large_units_and_second_run_refused(tmp_path):
     """A model in millimetres (diagonal ~5000) renders (clip range follows the model); a second
     run on the same OUT is refused while the first holds the lock, and a finished run's lock is free."""

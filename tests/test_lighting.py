@@ -19,8 +19,6 @@ from conftest import render_job
 from shapenetcoco.dataset.exr import read_channels
 from shapenetcoco.pipeline.job import JOB_VERSION, RAW_RGB, JobError, check_job, raw_name
 
-pytestmark = pytest.mark.blender
-
 W, H = 64, 48
 F = 70.0
 
@@ -67,6 +65,7 @@ def sphere_job(tmp_path, rotations):
     return job
 
 
+@pytest.mark.blender
 def test_rotating_the_panorama_moves_the_lit_side(tmp_path):
     # rotation @ d is the panorama direction of world direction d; the disc is at panorama +X
     rotations = [rot_y(0.0), rot_y(180.0), rot_y(90.0)]  # light from world +X, -X, +Z
@@ -101,6 +100,7 @@ def test_environment_is_checked(tmp_path):
         check_job(bad)
 
 
+@pytest.mark.blender
 def test_planned_lighting_agrees_with_the_background(tmp_path):
     """Through plan.build_job: the side of the sphere that is lit faces the panorama's bright disc
     as the view's own background projection places it (camera direction C^T e_x)."""

@@ -464,6 +464,7 @@ def test_bad_arguments_exit_2(tiny, tmp_path):
     assert r.exit_code == 2 and "CHECKPOINT" in r.output
 
 
+@pytest.mark.blender
 def test_train_takes_the_category_a_mesh_dataset_was_made_with(tmp_path):
     """A category outside manifests/categories.json (``--meshes --category "Coffee Mugs"``, folder
     id the slug coffee_mugs) is found by its name, in any case, or by its folder id."""

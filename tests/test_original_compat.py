@@ -135,6 +135,7 @@ def offset_dataset(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.blender
 @pytest.mark.parametrize("which", ["procedural_dataset", "offset_dataset"])
 def test_authors_readers_recover_the_camera(which, request):
     out = request.getfixturevalue(which)
@@ -217,6 +218,7 @@ def test_same_keys_in_every_view_and_collate(tmp_path, procedural_dataset):
     assert isinstance(sidecars["K"], list) and torch.is_tensor(sidecars["width"])
 
 
+@pytest.mark.blender
 def test_cache_files_survive_resume_and_every_category_has_a_folder(tmp_path):
     out = tmp_path / "out"
     args = ["--categories", "cars,chairs,airplanes", "--limit", "1", "--views", "1", "--seed", "3", *SMALL]
@@ -234,6 +236,7 @@ def test_cache_files_survive_resume_and_every_category_has_a_folder(tmp_path):
     assert (out / "test" / "02958343" / "notes" / "mine.txt").is_file()
 
 
+@pytest.mark.blender
 def test_resume_of_a_v1_dataset_is_refused(tmp_path):
     out = tmp_path / "old"
     run_cli("generate", out, "--limit", "1", "--views", "1", "--categories", "cars", *SMALL, check=0)

@@ -179,14 +179,11 @@ def keys_assigned(function, name: str) -> set[str]:
 
 
 def test_manifest_keys_are_documented(docs, tmp_path):
-    """A manifest line: the record build.build_instance makes, as driver.item_record lists it."""
-    from shapenetcoco.pipeline import build, driver
-    from shapenetcoco.sources.items import MeshItem
+    """A manifest line: the record build.build_instance makes (the driver lists it as it is)."""
+    from shapenetcoco.pipeline import build
 
-    built = keys_assigned(build.build_instance, "record")
-    assert len(built) >= 10 and set(contract.MANIFEST_FIELDS) <= built
-    item = MeshItem("mug", "mug", "a", path=tmp_path / "a.obj", id_kind="slug")
-    listed = driver.item_record(item, {key: None for key in built})
+    listed = keys_assigned(build.build_instance, "record")
+    assert len(listed) >= 10 and set(contract.MANIFEST_FIELDS) <= listed and "id_kind" in listed
     documented = documented_keys(docs["docs/format.md"], contract.MANIFEST)
     assert set(listed) == set(documented)
     assert tuple(k for k, when in documented.items() if when == "always") == contract.MANIFEST_FIELDS

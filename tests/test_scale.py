@@ -139,6 +139,7 @@ def test_ray_task_killed_mid_instance_is_retried(single, tmp_path, ray_cluster):
     assert verify(out, progress=False).ok
 
 
+@pytest.mark.blender
 def test_worker_memory_is_flat_over_many_instances(tmp_path):
     """One Blender worker renders 50 small instances in a row; its resident memory after the
     10th and the 50th instance differ by less than 60 MB (README, "Scale")."""
@@ -150,6 +151,7 @@ def test_worker_memory_is_flat_over_many_instances(tmp_path):
     assert growth < 60, rss
 
 
+@pytest.mark.blender
 def test_eevee_rgb_with_cycles_maps(tmp_path):
     """--engine eevee renders the RGB (recorded in dataset.json); the maps still come from
     Cycles' peeling, and the dataset verifies (Color_00 equals the background away from the object)."""
@@ -173,6 +175,7 @@ def worker_runs(out: Path) -> dict[int, dict]:
     return runs
 
 
+@pytest.mark.blender
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs two cores")
 def test_auto_workers_are_pinned_to_cores_of_their_own(tmp_path):
     """--workers auto on this machine starts one one-thread worker per core (at most one per
@@ -237,6 +240,7 @@ def hold_core(env: dict, core: int):
     return f
 
 
+@pytest.mark.blender
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="pinning needs two cores")
 def test_a_core_claimed_elsewhere_is_left_alone(tmp_path):
     """A core another worker holds (another run on this machine) is skipped: the run's one

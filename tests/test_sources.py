@@ -212,12 +212,14 @@ def run_hostile(tmp_path: Path, file_loop: bool) -> None:
     assert sorted(l["model_id"] for l in lines) == bad
 
 
+@pytest.mark.blender
 def test_hostile_tree_on_the_command_line(tmp_path):
     """Each bad entry (device, broken link, FIFO) is one failures.jsonl line, the good mesh is
     made, exit 1; folder loops are not followed."""
     run_hostile(tmp_path, file_loop=False)
 
 
+@pytest.mark.blender
 def test_file_symlink_loop_on_the_command_line(tmp_path):
     """A symlink loop among the files (x.obj -> y.obj -> x.obj): one failure line each."""
     run_hostile(tmp_path, file_loop=True)

@@ -58,6 +58,7 @@ def run(tmp_path: Path, worker: WorkerProcess, job: dict, name: str, **render) -
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
     w = WorkerProcess(tmp_path_factory.mktemp("log") / "worker.log")
+    w.start()  # here, not in the first test: a fixture of BLENDER_FIXTURES starts Blender (conftest)
     yield w
     w.close()
 

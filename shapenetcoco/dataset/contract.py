@@ -295,7 +295,7 @@ def unstack(layer: ExrLayer, array: np.ndarray) -> dict[str, np.ndarray]:
 
 # ---------------------------------------------------------------- JSON records
 #
-# The records beside the instances (build.build_instance, driver.item_record / Generator.fail,
+# The records beside the instances (build.build_instance, Generator.fail,
 # driver.dataset_record, out.write_index). A key with a ``when`` is written only then.
 
 #: How every JSON file of the dataset is written (json.dumps with sort_keys).

@@ -42,7 +42,7 @@ _FACE = re.compile(rb"[ \t\r]*(?:(?:\d+[ \t\r]+){2,}\d+|(?:\d+/\d+[ \t\r]+){2,}\
 
 
 class ObjParseError(ValueError):
-    """An OBJ that cannot be read (``meshprep`` turns it into a MeshError)."""
+    """An OBJ that cannot be read (``prepare`` turns it into a MeshError)."""
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""PLY, GLB/GLTF, OFF and STL read with trimesh into a canonical mesh (``objcanon.Canon``).
+"""PLY, GLB/GLTF, OFF and STL read with trimesh into a canonical mesh (``canonical.Canon``).
 
 trimesh reads the geometry (``process=False``: vertices and faces as stored; a scene's
 node transforms applied), texture coordinates and the normals a file stores. It never

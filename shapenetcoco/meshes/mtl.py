@@ -1,5 +1,5 @@
 """The materials of an OBJ: its MTL files read the way Blender's importer reads them, turned
-into canonical materials (``objcanon.CanonMaterial``) whose maps name checked copies.
+into canonical materials (``canonical.CanonMaterial``) whose maps name checked copies.
 
 Which MTL files: every ``mtllib`` line (its whole text is one file name, as Blender reads
 it; where no such file exists, each whitespace-separated word is tried) and then, as

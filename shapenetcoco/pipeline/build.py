@@ -3,7 +3,7 @@
 A build runs wherever an executor puts it (a thread of the local pool, a Ray actor on
 another node). It renders the instance in a Blender worker, writes every file of the
 data contract into its partial folder and returns a :class:`Built`; it never touches
-the manifest or the final folders, which only the driver (``generate.Generator``)
+the manifest or the final folders, which only the driver (``driver.Generator``)
 writes. Everything it needs is in a picklable :class:`BuildSpec`.
 """
 
@@ -150,7 +150,17 @@ def portable_text(text: str, item: MeshItem) -> str:
 
 
 def source_record(item: MeshItem) -> str | dict:
-    """The manifest's ``source``: ``{"kind": "meshes", "root", "path", "up", "front"}``
+    """The manifest's ``source`` of an item: where its mesh came from (:func:`mesh_source`), with
+    the fields its source adds (``MeshItem.source_extra``; a BOP model:
+    ``{"kind": "bop", ..., "object_id": 1, "units": "mm"}``)."""
+    record = mesh_source(item)
+    if item.source_extra and isinstance(record, dict):
+        record = {**record, **dict(item.source_extra)}
+    return record
+
+
+def mesh_source(item: MeshItem) -> str | dict:
+    """Where an item's mesh came from: ``{"kind": "meshes", "root", "path", "up", "front"}``
     (``--meshes``), ``{"kind": "shapenet", "root", "path", "version"}`` (``--shapenet``), or
     ``{"procedural": [category, index, seed]}``. ``root`` is the folder as given on the command
     line and ``path`` the mesh file below it (POSIX), so no record names this machine's
@@ -174,7 +184,8 @@ def source_record(item: MeshItem) -> str | dict:
 
 def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
                    warn: Callable[[str], None] = lambda message: None) -> Built:
-    """Render one instance and write all its files into its partial folder."""
+    """Render one instance and write all its files into its partial folder; the result carries
+    the instance's manifest line, complete (the driver lists it as it is)."""
     out = Path(spec.out)
     render = spec.render
     split = spec.split_of[item.key]
@@ -220,6 +231,8 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     record = {"split": split, "category": item.category, "synset": item.synset,
               "model_id": item.model_id, "views": len(job["views"]), "source": source_record(item),
               "nocs": job["nocs"], "faces": mesh.faces, "files": records}
+    if item.id_kind is not None:  # a category outside manifests/categories.json
+        record["id_kind"] = item.id_kind
     if mesh.warnings:
         record["warnings"] = [portable_text(w, item) for w in mesh.warnings]
     timings.update({"prepare": t1 - t0, "worker": t2 - t1, "write": t3 - t2,

@@ -108,24 +108,6 @@ def dataset_record(settings: RenderSettings, counts: dict | None = None) -> dict
     }
 
 
-def source_of(item: MeshItem) -> str | dict:
-    """The manifest's ``source`` of an item: ``build.source_record``'s, with the fields its source
-    adds (``MeshItem.source_extra``; a BOP model: ``{"kind": "bop", ..., "object_id": 1, "units": "mm"}``)."""
-    record = source_record(item)
-    if item.source_extra and isinstance(record, dict):
-        record = {**record, **dict(item.source_extra)}
-    return record
-
-
-def item_record(item: MeshItem, record: dict) -> dict:
-    """A built instance's manifest line as the driver lists it: its ``source`` (:func:`source_of`)
-    and, for a category outside manifests/categories.json, its ``id_kind``."""
-    record = dict(record, source=source_of(item))
-    if item.id_kind is not None:
-        record["id_kind"] = item.id_kind
-    return record
-
-
 class Generator:
     """The driver of a run: prepares OUT, hands the instances to an executor, installs what
     comes back, and writes the manifest, splits and dataset.json."""
@@ -159,7 +141,7 @@ class Generator:
         mf.repair(manifest)
         mf.repair(out / contract.FAILURES)
         records: dict[str, dict] = {}
-        sources = {item.key: source_of(item) for item in self.items}
+        sources = {item.key: source_record(item) for item in self.items}
         for record in mf.read_lines(manifest):
             key = contract.record_key(record)
             if key in sources and record.get("source") != sources[key]:
@@ -188,11 +170,11 @@ class Generator:
             self.summary.warnings += 1
             tqdm.write(message, file=sys.stderr)
 
-    def install(self, built: Built, item: MeshItem | None = None) -> None:
+    def install(self, built: Built) -> None:
         """Move a built instance into place and list it: the only writer of the manifest."""
         t0 = time.perf_counter()
         partial = Path(built.partial)
-        record = built.record if item is None else item_record(item, built.record)
+        record = built.record
         key = contract.record_key(record)
         source = partial / "source"
         final = self.out / contract.instance_rel(record["split"], key)
@@ -242,7 +224,7 @@ class Generator:
                                         "space and run the same command again to finish the job")
             return
         record = {"synset": item.synset, "model_id": item.model_id, "category": item.category,
-                  "source": source_of(item), "reason": portable_text(failure_reason(exc), item)}
+                  "source": source_record(item), "reason": portable_text(failure_reason(exc), item)}
         if item.id_kind is not None:
             record["id_kind"] = item.id_kind
         with self.lock:
@@ -288,7 +270,7 @@ class Generator:
         def on_result(item: MeshItem, built: Built | None, exc: BaseException | None) -> None:
             if exc is None:
                 try:
-                    self.install(built, item)
+                    self.install(built)
                 except Exception as install_error:
                     exc = install_error
             if exc is not None:

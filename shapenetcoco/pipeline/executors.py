@@ -2,7 +2,7 @@
 
 Both have one interface, ``run(spec, items, on_result, stop, warn)``: they run
 ``build.build_instance(spec, item, worker)`` for each instance and hand every result
-back to the driver (``generate.Generator``) through ``on_result(item, built, error)``;
+back to the driver (``driver.Generator``) through ``on_result(item, built, error)``;
 the driver alone moves instances into place and writes the manifest. ``stop()`` asks
 them to start no new instance. With Ray, OUT must be on a filesystem every node
 sees (NFS, Lustre, ...): builds write into ``OUT/.partial/`` and the driver

@@ -79,7 +79,7 @@ class RenderSettings:
 
     @classmethod
     def from_preset(cls, preset: dict, **overrides: Any) -> "RenderSettings":
-        """Settings from a preset dict (``presets.load_preset``) with fields replaced."""
+        """Settings from a preset dict (``defaults.load_preset``) with fields replaced."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(preset) - known)
         if unknown:

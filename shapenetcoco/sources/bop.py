@@ -15,7 +15,7 @@ have its file; files not listed are not read. BOP models are in millimetres: the
 clip range and lights of a job are in bounding-box diagonals, so nothing is rescaled, and
 the unit is recorded (:data:`UNITS`) in dataset.json's and every manifest line's ``source``.
 Each model's size in ``models_info.json`` travels with its item (:func:`declared_size`), and
-preparing the mesh warns when the file disagrees (``meshprep.size_mismatch``).
+preparing the mesh warns when the file disagrees (``meshes.prepare.size_mismatch``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Declarative data in ``manifests/``: the category table and the variant presets.
+"""The category table, ``manifests/categories.json`` (the variant presets: ``pipeline/defaults.py``).
 
 Categories
 ----------

@@ -82,16 +82,16 @@ class MeshItem:
     # manifest records instead of this machine's absolute paths; None: the absolute path
     given: tuple[str, str] | None = None
     # --meshes: (up, front) axes of the file ("y"/"z", "-z"/"+x"/...), rotated into ShapeNet's
-    # frame when the mesh is prepared (meshprep.to_shapenet_frame); None: used as it is
+    # frame when the mesh is prepared (meshes.prepare.to_shapenet_frame); None: used as it is
     orientation: tuple[str, str] | None = None
     # a category outside manifests/categories.json: what ``synset`` is, "synset" (a WordNet offset)
     # or "slug" (of the category's name), recorded as the manifest line's "id_kind"; None: the table's
     id_kind: str | None = None
     # (key, value) pairs the manifest's "source" gets besides those of build.source_record, e.g.
-    # (("kind", "bop"), ("object_id", 1), ("units", "mm")) for a BOP model (generate.source_of)
+    # (("kind", "bop"), ("object_id", 1), ("units", "mm")) for a BOP model (build.source_record)
     source_extra: tuple[tuple[str, object], ...] = ()
     # the size a dataset declares for the mesh, in the file's units: (diameter, (size_x, size_y,
-    # size_z) or None, who declares it), e.g. a BOP models_info.json entry; meshprep.prepare warns,
+    # size_z) or None, who declares it), e.g. a BOP models_info.json entry; meshes.prepare.prepare warns,
     # naming both, when the file disagrees (a model in metres listed in millimetres). None: unknown
     declared_size: tuple[float, tuple[float, float, float] | None, str] | None = None
 

@@ -29,6 +29,7 @@ def tmpfs(path: Path, size: str, readonly: bool = False):
         subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
+@pytest.mark.blender
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_disk_full_stops_then_resumes(tmp_path, workers):
     full = tmp_path / "full"
@@ -82,6 +83,7 @@ def test_missing_parent_and_files_in_the_way(tmp_path):
     assert not (out / ".logs").exists()  # refused before any work
 
 
+@pytest.mark.blender
 def test_stale_lock_of_a_dead_run_is_not_a_deadlock(tmp_path):
     """flock dies with its holder: a lock file left by a killed run does not block."""
     out = tmp_path / "out"

@@ -116,6 +116,7 @@ def test_bad_textures_dropped_with_warnings(hostile):
     assert "textured: absolute texture path" in run["result"].stderr
 
 
+@pytest.mark.blender
 def test_huge_mesh_is_bounded_by_timeout(tmp_path):
     """A 3-million-face mesh: its Blender phase (start, import of a ~150 MB OBJ, BVH, render)
     cannot fit in --timeout 1, so it fails as timed out and the worker is killed; the run ends."""
@@ -138,6 +139,7 @@ def test_huge_mesh_is_bounded_by_timeout(tmp_path):
     assert not (out / ".partial").exists()
 
 
+@pytest.mark.blender
 def test_hostile_photos_skipped_and_recorded(tmp_path):
     photos = tmp_path / "photos"
     photos.mkdir()
@@ -169,6 +171,7 @@ def test_hostile_photos_skipped_and_recorded(tmp_path):
         assert bad not in used
 
 
+@pytest.mark.blender
 def test_split_file_problems(tmp_path):
     meshes = tmp_path / "m"
     meshes.mkdir()

@@ -85,6 +85,7 @@ def test_sigkill_main_process_ten_times(tmp_path, uninterrupted):
     finish_and_compare(out, uninterrupted)
 
 
+@pytest.mark.blender
 def test_sigkill_blender_worker_ten_times(tmp_path):
     """Workers killed at random points as they appear; each run goes on without the instance."""
     args = ["--limit", "3", "--categories", "cars,airplanes", "--views", "2", "--seed", "22", *SMALL]

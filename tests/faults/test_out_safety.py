@@ -48,6 +48,7 @@ def test_a_users_folder_is_refused_and_left_alone(tmp_path):
     assert sorted(os.listdir(user)) == ["notes.txt", "train"]
 
 
+@pytest.mark.blender
 def test_a_dataset_without_dataset_json_is_not_resumed(tmp_path):
     out = tmp_path / "out"
     run_cli("generate", out, *TINY, check=0)
@@ -57,6 +58,7 @@ def test_a_dataset_without_dataset_json_is_not_resumed(tmp_path):
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
 
 
+@pytest.mark.blender
 def test_out_inside_or_around_the_meshes_is_refused(tmp_path):
     meshes = tmp_path / "meshes"
     meshes.mkdir()
@@ -87,6 +89,7 @@ def shard_with_key(tmp_path, key: str, data: bytes) -> Path:
     return shard
 
 
+@pytest.mark.blender
 def test_merge_checks_every_key_before_copying(tmp_path):
     outside = tmp_path / "outside"
     outside.mkdir()
@@ -104,6 +107,7 @@ def test_merge_checks_every_key_before_copying(tmp_path):
         assert instances(shard)  # the shard itself is untouched
 
 
+@pytest.mark.blender
 def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
     """Slow renders (no denoiser, many samples) on two workers; SIGINT mid-render: the run ends
     within 5 s, lists only complete instances, records no failure; the same command then
@@ -197,6 +201,7 @@ def test_a_partial_folder_of_anyone_else_is_refused_not_deleted(tmp_path, kind):
     assert not (out / "manifest.jsonl").exists()
 
 
+@pytest.mark.blender
 def test_a_partial_folder_a_killed_run_left_is_cleared(tmp_path):
     """The .partial of a killed run (mark and half-built instances) is removed by the next run."""
     out = tmp_path / "out"

@@ -1,5 +1,5 @@
 """Texture paths cannot reach Blender unchecked: Blender only ever imports the canonical OBJ and
-MTL that meshprep writes (shapenetcoco/meshes/canonical.py), whatever spelling the input uses.
+MTL that meshes/prepare.py writes (shapenetcoco/meshes/canonical.py), whatever spelling the input uses.
 
 The property test feeds ``prepare.prepare`` OBJ/MTL spellings on which Blender's importer and
 a Python parser disagree (map options with values, several names on one ``mtllib`` line, no
