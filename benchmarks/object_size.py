@@ -147,7 +147,7 @@ def measures(mask: np.ndarray) -> tuple[float, float, bool]:
 
 def instances(limit: int, seed: int, categories: str = CATEGORIES) -> list[tuple]:
     """(item, vertices, faces, centre, diagonal) of the embedded default's instances."""
-    items, _, _ = select.find_items(None, None, None, categories, limit, seed)
+    items, _, _ = select.find_items(select.SourceOptions(categories=categories, limit=limit, seed=seed))
     out = []
     for item in items:
         model = procedural.generate(*item.procedural)

@@ -3,19 +3,20 @@
 A user's mistake (:class:`errors.UserError`: a bad argument, an unreadable input, an OUT
 that is not ours) ends with one line on stderr naming it and exit code 2, before any work
 starts. Any other exception is a bug: its traceback goes to stderr with a line asking for
-a report, and the exit code is 1 (as for a run where an instance failed).
+a report, and the exit code is 1 (as for a run where an instance failed); ``commands.py``
+decides both for every command.
 """
 
 from __future__ import annotations
 
 import sys
-import traceback
 import warnings
 from pathlib import Path
 
 import click
 
 from . import __version__, options
+from .commands import EXIT_BUG, EXIT_USAGE, CommandGroup  # noqa: F401  (EXIT_BUG: the bugs' exit code)
 from .dataset import contract, splits
 from .errors import ArgError, UserError
 from .pipeline import defaults
@@ -25,11 +26,12 @@ from .pipeline.job import DENOISERS, DEVICES, ENGINES
 from .pipeline.settings import LIGHTING, QUALITY, QUALITY_HELP
 from .sources.items import FRONT_AXES, UP_AXES
 
-EXIT_BUG = 1
-EXIT_USAGE = 2
 EXIT_STOPPED = 3  # the run stopped early (disk full); the same command resumes it
-BUG_REPORT = ("shapenetcoco {version}: this is a bug in shapenetcoco, not a mistake in your input; "
-              "please report it with the traceback above and the command you ran")
+
+
+def preset_values(key: str, between: str = " ", sep: str = ", ") -> str:
+    """``coco 20, plain 5``: each preset's value of ``key``, for an option's help."""
+    return sep.join(f"{v}{between}{defaults.load_preset(v)[key]}" for v in defaults.preset_names())
 
 
 def fail_usage(command: str, exc: Exception) -> None:
@@ -37,26 +39,7 @@ def fail_usage(command: str, exc: Exception) -> None:
     sys.exit(EXIT_USAGE)
 
 
-class Commands(click.Group):
-    """The command group: a :class:`UserError` out of any command is one line and exit 2;
-    any other exception is a bug: traceback, a line asking for a report, exit 1."""
-
-    def invoke(self, ctx: click.Context):
-        try:
-            return super().invoke(ctx)
-        except UserError as exc:
-            name = f"shapenetcoco {ctx.invoked_subcommand}" if ctx.invoked_subcommand else "shapenetcoco"
-            click.echo(f"{name}: error: {exc}", err=True)
-            ctx.exit(EXIT_USAGE)
-        except (click.exceptions.Exit, click.ClickException, click.Abort):
-            raise
-        except Exception:
-            click.echo(traceback.format_exc().rstrip(), err=True)
-            click.echo(BUG_REPORT.format(version=__version__), err=True)
-            ctx.exit(EXIT_BUG)
-
-
-@click.group(cls=Commands)
+@click.group(cls=CommandGroup)
 @click.version_option(__version__, prog_name="shapenetcoco")
 def main() -> None:
     """Regenerate the ShapeNetCOCO / ShapeNetPlain datasets (NOCS and X-NOCS maps)."""
@@ -99,7 +82,7 @@ def main() -> None:
 @click.option("--limit", type=int, help=f"At most N instances per category (embedded default: {GENERATE['limit']}).")
 @click.option("--variant", type=click.Choice(defaults.preset_names()), default=GENERATE["variant"], show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
-@click.option("--views", type=int, help="Views per instance (coco 20, plain 5).")
+@click.option("--views", type=int, help=f"Views per instance ({preset_values('views')}).")
 @click.option("--width", type=int, help="Image width in pixels, 8..16384 (the intrinsics scale with it unless "
               "given; without --height the height keeps the preset's 4:3).")
 @click.option("--height", type=int, help="Image height in pixels, 8..16384 (without --width the width keeps "
@@ -120,10 +103,10 @@ def main() -> None:
                    "[default: the preset's].")
 @click.option("--azimuth", metavar="LO,HI|A",
               help="Camera azimuth in degrees, within [-360, 360]: LO,HI (uniform) or one value "
-                   "[default: the preset's, -180,180]; 0 looks at the object's front.")
+                   "[default: the preset's]; 0 looks at the object's front.")
 @click.option("--layers", type=int, help="Also write the first K depth-peeling layers (nocs_kK, depth_kK).")
 @click.option("--backgrounds", help="Photo folder (e.g. COCO train2017), or panoramas | skimage | white "
-              "[coco: panoramas; plain: white].")
+              f"[{preset_values('background', ': ', '; ')}].")
 @click.option("--lighting", type=click.Choice(LIGHTING), default=GENERATE["lighting"], show_default=True,
               help="auto: the panorama lights the object when backgrounds are panoramas, else the paper's "
                    "camera-relative lights; camera: always the camera-relative lights; environment: the "
@@ -255,7 +238,7 @@ def chamfer(a, b, max_points, seed):
         fail_usage("chamfer", ArgError("--max-points", f"must be >= 1, got {max_points}"))
     try:
         pa, pb = points.points_from(a), points.points_from(b)
-    except ch.PointsError as exc:
+    except points.PointSetError as exc:
         fail_usage("chamfer", exc)
     pa, pb = ch.prune(pa, max_points, seed), ch.prune(pb, max_points, seed + 1)
     d = ch.chamfer(pa, pb)
@@ -288,7 +271,10 @@ def check_device(device: str) -> int:
     from .pipeline.blender import WORKER_SCRIPT
 
     probe = WORKER_SCRIPT.with_name("devices.py")
-    out = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True, timeout=120)
+    try:
+        out = subprocess.run([sys.executable, str(probe)], capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        raise ArgError("--device", "Cycles' device query took over 120 s; use --device cpu") from None
     try:
         found = json.loads(out.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):

@@ -105,7 +105,10 @@ def check_out_is_ours(out: Path) -> None:
     """An existing OUT must be empty or a shapenetcoco dataset (dataset.json of ours)."""
     import json
 
-    entries = sorted(os.listdir(out))
+    try:
+        entries = sorted(os.listdir(out))
+    except OSError as exc:
+        raise ArgError("OUT", f"{out} cannot be read ({exc.strerror or exc})") from None
     meta = out / contract.DATASET_JSON
     if not entries or set(entries) <= {contract.LOCK, contract.LOGS_DIR, contract.PARTIAL_DIR}:
         return  # new, or a first run killed before it wrote dataset.json
@@ -212,10 +215,7 @@ def render_settings(variant: str, *, views=None, width=None, height=None, focal=
     if variant not in defaults.preset_names():
         raise ArgError("--variant", f"unknown variant {variant!r} (known: {', '.join(defaults.preset_names())})")
     check_lighting_name(lighting)
-    try:
-        preset = defaults.load_preset(variant)
-    except ValueError as exc:
-        raise ArgError("--variant", str(exc)) from None
+    preset = defaults.load_preset(variant)  # a known variant: checked above
     config = dict(preset)
     if quality not in QUALITY:
         raise ArgError("--quality", f"expected one of {', '.join(QUALITY)}, got {quality!r}")
@@ -293,7 +293,7 @@ def run_options(out: Path, *, timeout: float, memory_limit: int | None, threads:
 
 
 def size_run(run: RunSettings, workers: int | None, todo: int, found_gpus: int) -> RunSettings:
-    """Workers and threads for ``todo`` instances left (``workers`` None: auto; README "Scale")."""
+    """Workers and threads for ``todo`` instances left (``workers`` None: auto; docs/scale.md)."""
     from .pipeline.executors import auto_workers, usable_cores
 
     gpus = list(run.gpus)

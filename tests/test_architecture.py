@@ -165,6 +165,9 @@ def test_the_worker_imports_only_the_job_and_the_exr_reader():
     assert found <= allowed, f"blender_scripts imports {sorted(found - allowed)}"
     for module in allowed:  # and those import nothing else of the package but errors
         assert graph()[module] <= {"shapenetcoco.errors"}, (module, graph()[module])
+    for package in ("shapenetcoco", "shapenetcoco.pipeline", "shapenetcoco.dataset"):  # run on the way there
+        body = ast.parse(modules()[package].read_text()).body
+        assert all(isinstance(n, ast.Expr) or (isinstance(n, ast.Assign)) for n in body), f"{package} imports"
 
 
 def test_only_model_and_cli_import_the_model():

@@ -311,10 +311,10 @@ def test_failures_jsonl_is_always_written(tmp_path):
     from shapenetcoco.pipeline.driver import Generator, dataset_record
     from shapenetcoco.dataset.merge import read_shard
     from shapenetcoco.pipeline.settings import RunSettings
-    from shapenetcoco.sources.select import find_items
+    from shapenetcoco.sources.select import SourceOptions, find_items
 
     out = tmp_path / "out"
-    items, cats, source = find_items(None, None, None, "cars", 1, 0)
+    items, cats, source = find_items(SourceOptions(categories="cars", limit=1, seed=0))
     settings = options.render_settings("plain").replace(source=source)
     run = RunSettings(out=out, progress=False)
 
@@ -362,13 +362,13 @@ def test_photo_folder_and_annotations_are_recorded_as_given():
 
 def test_split_file_and_mesh_paths_are_recorded_as_given(tmp_path, monkeypatch):
     from shapenetcoco.pipeline.build import source_record
-    from shapenetcoco.sources.select import assign_splits, find_items
+    from shapenetcoco.sources.select import SourceOptions, assign_splits, find_items
 
     monkeypatch.chdir(tmp_path)
     (tmp_path / "meshes" / "a").mkdir(parents=True)
     (tmp_path / "meshes" / "a" / "model.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     (tmp_path / "lists.txt").write_text("train a\n")
-    items, _, source = find_items(None, "./meshes", "chairs", "", None, 0, up="z", front="+x")
+    items, _, source = find_items(SourceOptions(meshes="./meshes", category="chairs", up="z", front="+x"))
     assert source == {"kind": "meshes", "root": "meshes", "category": "chairs", "up": "z", "front": "+x"}
     (item,) = items
     assert item.path == tmp_path / "meshes" / "a" / "model.obj" and item.asset_root == tmp_path / "meshes"

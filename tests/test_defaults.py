@@ -23,8 +23,8 @@ from shapenetcoco import cli, options
 from shapenetcoco.pipeline import job
 from shapenetcoco.pipeline.defaults import GENERATE, load_preset, preset_names
 from shapenetcoco.pipeline.settings import QUALITY, RenderSettings, RunSettings
-from shapenetcoco.sources import procedural
-from shapenetcoco.sources.select import find_items
+from shapenetcoco.sources import catalog
+from shapenetcoco.sources.select import SourceOptions, find_items
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -133,8 +133,8 @@ def test_settings_objects_use_the_table():
 
 
 def test_embedded_default_instance_count():
-    assert GENERATE["limit"] == procedural.DEFAULT_INSTANCES
-    items, cats, _ = find_items(None, None, None, "cars,chairs", None, 0)
+    assert GENERATE["limit"] == catalog.PROCEDURAL_INSTANCES
+    items, cats, _ = find_items(SourceOptions(categories="cars,chairs", seed=0))
     assert len(items) == GENERATE["limit"] * len(cats) == GENERATE["limit"] * 2
     assert f"embedded default: {GENERATE['limit']}" in generate_option("limit").help
 

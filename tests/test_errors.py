@@ -9,7 +9,7 @@ import sys
 
 from click.testing import CliRunner
 
-from shapenetcoco import cli, errors
+from shapenetcoco import cli, commands, errors
 from shapenetcoco.dataset import points
 from shapenetcoco.sources import select
 
@@ -24,7 +24,7 @@ def test_an_internal_error_is_a_bug_with_its_traceback(tmp_path, monkeypatch):
 
     monkeypatch.setattr(select, "select", broken)
     result = invoke("generate", tmp_path / "out", "--no-progress")
-    assert result.exit_code == cli.EXIT_BUG == 1, (result.exit_code, result.output)
+    assert result.exit_code == commands.EXIT_BUG == 1, (result.exit_code, result.output)
     assert "Traceback (most recent call last)" in result.stderr
     assert "KeyError: 'no such key'" in result.stderr
     assert "this is a bug in shapenetcoco" in result.stderr.splitlines()[-1]
@@ -50,7 +50,7 @@ def test_a_users_mistake_is_one_line_and_exit_2(tmp_path, monkeypatch):
 
     monkeypatch.setattr(select, "select", refused)
     result = invoke("generate", tmp_path / "out", "--no-progress")
-    assert result.exit_code == cli.EXIT_USAGE == 2
+    assert result.exit_code == commands.EXIT_USAGE == 2
     assert result.stderr.strip().splitlines() == ["shapenetcoco generate: error: the folder holds nothing usable"]
 
 
@@ -68,7 +68,8 @@ def test_a_user_error_a_command_does_not_catch_is_still_one_line(monkeypatch, tm
 
 def run_entry_point(code: str, *args: str) -> subprocess.CompletedProcess:
     """The console entry point ``cli.run`` in a fresh interpreter, after ``code``."""
-    script = f"import sys\n{code}\nfrom shapenetcoco import cli\nsys.argv = ['shapenetcoco', *{list(args)!r}]\ncli.run()\n"
+    script = (f"import sys\n{code}\nfrom shapenetcoco import cli\n"
+              f"sys.argv = ['shapenetcoco', *{list(args)!r}]\ncli.run()\n")
     return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
 
 
@@ -91,7 +92,9 @@ def test_user_errors_are_one_family():
     from shapenetcoco.dataset.merge import MergeError
     from shapenetcoco.dataset.out import DatasetBusy, DatasetMismatch
     from shapenetcoco.dataset.splits import SplitError
-    from shapenetcoco.geometry.chamfer import PointsError
+    from shapenetcoco.dataset.exr import ExrError
+    from shapenetcoco.dataset.out import OutUnusable
+    from shapenetcoco.dataset.points import PointSetError
     from shapenetcoco.meshes.prepare import MeshError
     from shapenetcoco.pipeline.job import JobError
     from shapenetcoco.sources.backgrounds.base import BackgroundError
@@ -102,6 +105,54 @@ def test_user_errors_are_one_family():
     from shapenetcoco.viz.data import PreviewError
 
     for kind in (errors.ArgError, UnsafePath, JsonFileError, MergeError, DatasetBusy, DatasetMismatch, SplitError,
-                 PointsError, MeshError, JobError, BackgroundError, BopError, CategoryError, MeshFolderError,
+                 PointSetError, ExrError, OutUnusable, MeshError, JobError, BackgroundError, BopError, CategoryError,
+                 MeshFolderError,
                  ShapeNetError, PreviewError):
         assert issubclass(kind, errors.UserError), kind
+
+
+def test_a_nested_command_is_named_in_full():
+    """``shapenetcoco model eval: error: ...``, not the group's name alone."""
+    import click
+
+    @click.group(cls=commands.CommandGroup)
+    def top():
+        pass
+
+    @top.group(cls=commands.CommandGroup)
+    def sub():
+        pass
+
+    @sub.command()
+    def leaf():
+        raise errors.UserError("nothing to do")
+
+    result = CliRunner().invoke(top, ["sub", "leaf"], prog_name="anything")
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == ["shapenetcoco sub leaf: error: nothing to do"]
+
+
+def test_an_out_that_cannot_be_prepared_is_the_users(tmp_path):
+    """A file where generate keeps a folder (found only once OUT is being prepared): one
+    line naming OUT and the reason, not a traceback."""
+    from shapenetcoco import options
+    from shapenetcoco.dataset.out import OutUnusable
+    from shapenetcoco.pipeline.driver import Generator
+    from shapenetcoco.sources.select import SourceOptions, find_items
+
+    items, cats, source = find_items(SourceOptions(categories="cars", limit=1, seed=0))
+    settings = options.render_settings("plain").replace(source=source)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "train").write_text("in the way\n")
+    gen = Generator(out, settings, items, {i.key: "train" for i in items}, progress=False,
+                    synsets=tuple(c.synset for c in cats))
+    try:
+        gen.prepare_out()
+    except OutUnusable as exc:
+        assert str(out) in str(exc) and "cannot be prepared" in str(exc), exc
+    else:
+        raise AssertionError("prepare_out took a file for a folder")
+    finally:
+        getattr(gen, "lock_file", None) and gen.lock_file.close()
+    assert (out / "train").read_text() == "in the way\n", "the user's file was touched"

@@ -244,7 +244,7 @@ def test_shapenet_roots_per_category(tmp_path, real_meshes):
 def test_shapenet_roots_bad_values(tmp_path, values, categories, needles):
     """Each --shapenet mistake is an ArgError naming --shapenet and the culprit (no Blender)."""
     from shapenetcoco.errors import ArgError
-    from shapenetcoco.sources.select import find_items
+    from shapenetcoco.sources.select import SourceOptions, find_items
 
     trees = {"V1": tmp_path / "v1" / "03001627" / "c1" / "model.obj",
              "V2": tmp_path / "v2" / "02958343" / "k1" / "models" / "model_normalized.obj"}
@@ -254,7 +254,7 @@ def test_shapenet_roots_bad_values(tmp_path, values, categories, needles):
     names = {"V1": str(tmp_path / "v1"), "V2": str(tmp_path / "v2"), "MISSING": str(tmp_path / "missing")}
     values = [re.sub("V1|V2|MISSING", lambda m: names[m.group()], v) for v in values]
     with pytest.raises(ArgError) as caught:
-        find_items(values, None, None, categories, None, 0)
+        find_items(SourceOptions(shapenet=values, categories=categories, seed=0))
     message = str(caught.value)
     assert message.startswith("--shapenet: ") and "\n" not in message
     assert all(n in message for n in needles), message
@@ -262,12 +262,12 @@ def test_shapenet_roots_bad_values(tmp_path, values, categories, needles):
 
 def test_shapenet_root_with_equals_sign_is_a_path(tmp_path):
     """'X=DIR' where X is no category is one path; one root keeps dataset.json's old source form."""
-    from shapenetcoco.sources.select import find_items
+    from shapenetcoco.sources.select import SourceOptions, find_items
 
     root = tmp_path / "odd=name"
     (root / "02958343" / "k1" / "models").mkdir(parents=True)
     (root / "02958343" / "k1" / "models" / "model_normalized.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
-    items, _, source = find_items((str(root),), None, None, "cars", None, 0)
+    items, _, source = find_items(SourceOptions(shapenet=(str(root),), categories="cars", seed=0))
     assert [(i.key, i.root, i.version) for i in items] == [("02958343/k1", root.resolve(), "v2")]
     assert source == {"kind": "shapenet", "root": str(root), "version": "v2"}  # as given
     result = run_cli("generate", tmp_path / "out", "--shapenet", f"cars={root}", "--shapenet", f"car={root}",

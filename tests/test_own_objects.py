@@ -22,7 +22,7 @@ from shapenetcoco.sources import catalog
 from shapenetcoco import cli
 from shapenetcoco.dataset import contract
 from shapenetcoco.errors import ArgError
-from shapenetcoco.sources.select import find_items, open_backgrounds
+from shapenetcoco.sources.select import SourceOptions, find_items, open_backgrounds
 
 GEN = cli.generate.name
 BOX = ("v -0.5 -0.3 -0.4\nv 0.5 -0.3 -0.4\nv 0.5 0.3 -0.4\nv -0.5 0.3 -0.4\n"
@@ -104,12 +104,13 @@ def test_categories_file_adds_names_aliases_and_coco_exclusions(tmp_path):
     meshes = tmp_path / "m"
     meshes.mkdir()
     (meshes / "a.obj").write_text(BOX)
-    items, found, source = find_items(None, meshes, "cup", "cars", None, 0, categories_file=cats)
+    items, found, source = find_items(SourceOptions(meshes=meshes, category="cup", categories="cars",
+                                                    categories_file=cats))
     assert [i.key for i in items] == ["03797390/a"] and items[0].id_kind == "synset"
     assert (found[0].name, found[0].coco_names) == ("mugs", ("cup",))
     assert source == {"kind": "meshes", "root": str(meshes), "category": "mugs", "synset": "03797390",
                       "id_kind": "synset", "up": "y", "front": "-z"}
-    toys = find_items(None, meshes, "toys", "cars", None, 0, categories_file=cats)[1][0]
+    toys = find_items(SourceOptions(meshes=meshes, category="toys", categories="cars", categories_file=cats))[1][0]
     assert (toys.synset, toys.id_kind) == ("toys", "slug")
     # --coco-annotations avoids the photos that show the file's COCO names
     photos = tmp_path / "photos"
@@ -152,14 +153,14 @@ def test_categories_file_and_bare_synsets_serve_shapenet(tmp_path):
     mesh = root / "03797390" / "m1" / "models" / "model_normalized.obj"
     mesh.parent.mkdir(parents=True)
     mesh.write_text(BOX)
-    items, cats, _ = find_items(str(root), None, None, "03797390", None, 0)
+    items, cats, _ = find_items(SourceOptions(shapenet=str(root), categories="03797390", seed=0))
     assert [i.key for i in items] == ["03797390/m1"] and items[0].id_kind == "synset"
     cats_file = tmp_path / "cats.json"
     cats_file.write_text('[{"name": "mugs", "synset": "03797390"}]')
-    items, cats, _ = find_items([f"mugs={root}"], None, None, "mugs", None, 0, categories_file=cats_file)
+    items, cats, _ = find_items(SourceOptions(shapenet=[f"mugs={root}"], categories="mugs", categories_file=cats_file))
     assert [(i.category, i.key) for i in items] == [("mugs", "03797390/m1")]
     with pytest.raises(ArgError, match="--categories: unknown category 'mugs'.*--categories-file"):
-        find_items(str(root), None, None, "mugs", None, 0)
+        find_items(SourceOptions(shapenet=str(root), categories="mugs", seed=0))
 
 
 # ---------------------------------------------------------------- BOP (no Blender)
@@ -167,20 +168,20 @@ def test_categories_file_and_bare_synsets_serve_shapenet(tmp_path):
 
 def test_bop_layouts(tmp_path):
     ycbv = bop_tree(tmp_path / "ycbv")
-    items, cats, source = find_items(None, None, None, "cars", None, 0, bop_dir=ycbv)
+    items, cats, source = find_items(SourceOptions(categories="cars", seed=0, bop=ycbv))
     assert [i.key for i in items] == ["ycbv/obj_000001", "ycbv/obj_000002"]
     assert [(c.name, c.synset, c.id_kind) for c in cats] == [("ycbv", "ycbv", "slug")]
     assert source == {"kind": "bop", "root": str(ycbv), "models": "models", "dataset": "ycbv", "units": "mm",
                       "category": "ycbv", "synset": "ycbv", "id_kind": "slug", "up": "y", "front": "-z"}
     # models/ is read before models_eval/; a models folder itself names the dataset by its parent
     bop_tree(ycbv, "models_eval")
-    assert find_items(None, None, None, "cars", None, 0, bop_dir=ycbv)[2]["models"] == "models"
-    items, cats, source = find_items(None, None, None, "cars", 1, 0, bop_dir=ycbv / "models_eval")
+    assert find_items(SourceOptions(categories="cars", seed=0, bop=ycbv))[2]["models"] == "models"
+    items, cats, source = find_items(SourceOptions(categories="cars", limit=1, seed=0, bop=ycbv / "models_eval"))
     assert [i.key for i in items] == ["ycbv/obj_000001"] and source["models"] == "."  # --limit 1
-    per = find_items(None, None, None, "cars", None, 0, bop_dir=ycbv, per_object=True)
+    per = find_items(SourceOptions(categories="cars", seed=0, bop=ycbv, per_object=True))
     assert [i.key for i in per[0]] == ["ycbv_obj_000001/obj_000001", "ycbv_obj_000002/obj_000002"]
     assert per[2]["per_object"] is True and "category" not in per[2]
-    mugs = find_items(None, None, "mugs=03797390", "cars", None, 0, bop_dir=ycbv)
+    mugs = find_items(SourceOptions(category="mugs=03797390", categories="cars", seed=0, bop=ycbv))
     assert {i.key for i in mugs[0]} == {"03797390/obj_000001", "03797390/obj_000002"}
 
 
@@ -191,12 +192,12 @@ def test_bop_sizes_are_compared_with_the_meshes(tmp_path):
 
     root = bop_tree(tmp_path / "ycbv")
     box = root / "models" / "obj_000002.ply"
-    items = find_items(None, None, None, "cars", None, 0, bop_dir=root)[0]
+    items = find_items(SourceOptions(categories="cars", seed=0, bop=root))[0]
     assert [prepare.prepare(i, tmp_path / f"w{n}", None).warnings for n, i in enumerate(items)] == [(), ()]
     metres = trimesh.creation.box(extents=(0.150, 0.080, 0.060))
     write_bop_ply(box, metres, COLOURS[2])
     for n, up in enumerate(("y", "z")):  # compared in the file's axes, whatever --up
-        items = find_items(None, None, None, "cars", None, 0, bop_dir=root, up=up)[0]
+        items = find_items(SourceOptions(categories="cars", seed=0, bop=root, up=up))[0]
         warnings = prepare.prepare(items[1], tmp_path / f"m{n}", None).warnings
         assert warnings == (f"the mesh spans 0.15 x 0.08 x 0.06 but {root / 'models' / 'models_info.json'} "
                             "(object 2, mm) declares 150 x 80 x 60 (1000 times the mesh): the records give the "

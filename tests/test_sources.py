@@ -16,7 +16,7 @@ from shapenetcoco.sources import catalog
 from shapenetcoco.errors import ArgError
 from shapenetcoco.sources import meshfolder, shapenet
 from shapenetcoco.sources.items import safe_id
-from shapenetcoco.sources.select import find_items
+from shapenetcoco.sources.select import SourceOptions, find_items
 
 CHAIRS = catalog.resolve_category("chairs")
 CARS = catalog.resolve_category("cars")
@@ -106,7 +106,7 @@ def test_collisions_refused_naming_both(tmp_path, first, second):
     message = str(caught.value)
     assert first in message and second in message and "\n" not in message, message
     with pytest.raises(ArgError) as arg:  # the option is named
-        find_items(None, m, "chairs", "", None, 0)
+        find_items(SourceOptions(meshes=m, category="chairs", categories="", seed=0))
     assert str(arg.value).startswith("--meshes: ") and first in str(arg.value)
 
 
@@ -267,7 +267,7 @@ def test_mesh_root_that_is_a_dataset_is_refused(tmp_path):
     write(m, "sources/03001627/a/model.obj")
     (m / ".lock").write_text("")
     with pytest.raises(ArgError, match="--meshes: .* is a shapenetcoco dataset"):
-        find_items(None, m, "chairs", "", None, 0)
+        find_items(SourceOptions(meshes=m, category="chairs", categories="", seed=0))
 
 
 # ---------------------------------------------------------------- ShapeNet

@@ -15,6 +15,7 @@ import click
 from ..errors import UserError
 from . import contract
 from . import manifest as mf
+from .jsonfile import read_json
 from .out import write_index
 
 
@@ -32,7 +33,10 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
     failures = path / contract.FAILURES
     if failures.exists() and failures.read_text().strip():
         raise MergeError(f"{path} has failed instances ({failures}); fix them or re-run before merging")
-    return json.loads(meta_path.read_text()), mf.read_lines(path / contract.MANIFEST)
+    meta = read_json(meta_path, MergeError)
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise MergeError(f"{meta_path}: not a shapenetcoco dataset.json (no config)")
+    return meta, mf.read_lines(path / contract.MANIFEST)
 
 
 def check_files(records: dict[str, tuple[Path, dict]]) -> list[tuple[Path, str]]:

@@ -24,12 +24,16 @@ from . import contract
 from . import manifest as mf
 
 
-class DatasetMismatch(UserError):
+class DatasetMismatch(UserError, ValueError):
     """OUT holds a dataset made with another configuration."""
 
 
-class DatasetBusy(UserError):
+class DatasetBusy(UserError, ValueError):
     """Another run holds OUT's lock."""
+
+
+class OutUnusable(UserError, OSError):
+    """OUT cannot be created, locked or written (the OS's reason in the message)."""
 
 
 def hold_lock(out: Path):
@@ -156,7 +160,7 @@ def write_index(out: Path, records: list[dict], dataset: dict) -> None:
               "per_category": {}}
     for r in records:
         counts["per_category"][r["category"]] = counts["per_category"].get(r["category"], 0) + 1
-    # categories outside manifests/categories.json: their folder id and what it is (README "Your own objects")
+    # categories outside manifests/categories.json: their folder id and what it is (docs/own_objects.md)
     own = {r["category"]: {"synset": r["synset"], "id_kind": r["id_kind"]} for r in records if "id_kind" in r}
     if own:
         dataset = dict(dataset, categories=dict(sorted(own.items())))

@@ -10,8 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import contract
+from ..errors import UserError
 from ..geometry.chamfer import PointsError, check_points
+from . import contract
+
+
+class PointSetError(UserError, PointsError):
+    """A path that holds no usable point set (the message names it and why)."""
 
 
 def view_points(layers_exr: Path) -> np.ndarray:
@@ -42,10 +47,10 @@ def points_from(path: Path) -> np.ndarray:
         views = [contract.frame_path(path, i, contract.LAYERS)
                  for i in contract.view_indices(path, contract.LAYERS.suffix)]
         if not views:
-            raise PointsError(f"{path} holds no frame_*_Layers.exr (not an instance folder)")
+            raise PointSetError(f"{path} holds no frame_*_Layers.exr (not an instance folder)")
         return np.concatenate([view_points(v) for v in views])
     if not path.is_file():
-        raise PointsError(f"{path} does not exist")
+        raise PointSetError(f"{path} does not exist")
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
@@ -58,8 +63,8 @@ def points_from(path: Path) -> np.ndarray:
             return check_points(view_points(path))
         if suffix == ".png":
             return check_points(png_points(path))
-    except PointsError:
-        raise
+    except PointsError as exc:
+        raise PointSetError(f"{path}: {exc}") from None
     except Exception as exc:
-        raise PointsError(f"cannot read points from {path}: {type(exc).__name__}: {exc}") from exc
-    raise PointsError(f"{path}: expected .ply, .npy, a Layers.exr / NOXRayTL PNG, or an instance folder")
+        raise PointSetError(f"cannot read points from {path}: {type(exc).__name__}: {exc}") from exc
+    raise PointSetError(f"{path}: expected .ply, .npy, a Layers.exr / NOXRayTL PNG, or an instance folder")

@@ -1,6 +1,6 @@
 """Pinhole cameras: intrinsics, look-at poses, sampling per variant, Unity convention.
 
-Conventions (the data contract, README "Cameras"):
+Conventions (the data contract, docs/format.md "Camera.json"):
 
 - World frame = the model file's frame (ShapeNetCore: +Y up).
 - ``world_to_camera`` is a 4x4 rigid transform in the OpenCV convention:
@@ -17,7 +17,8 @@ Conventions (the data contract, README "Cameras"):
   centre in Unity world coordinates; "rotation" is the unit quaternion
   (w, x, y, z) of the camera-to-world rotation in Unity frames,
   ``S @ R_c2w @ C`` (a proper rotation: both flips have determinant -1).
-  README "Cameras" derives what the authors' readers recover from it.
+  docs/design.md "CameraPose.json and the original readers" derives what the authors'
+  readers recover from it.
 """
 
 from __future__ import annotations

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
-from ..errors import UserError
 
 
-class PointsError(UserError, ValueError):
-    """A path that holds no usable point set."""
+class PointsError(ValueError):
+    """An array that is not a non-empty, finite (n, 3) point set."""
 
 
 def chamfer(a: np.ndarray, b: np.ndarray, workers: int = -1) -> float:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import click
 
+from ..commands import CommandGroup
+
 EXIT_USAGE = 2
 INSTALL_HINT = "PyTorch is not installed; install the model extra: pip install -e '.[model]'"
 
@@ -47,7 +49,7 @@ def _counts(command: str, text: str) -> list[int]:
     return counts
 
 
-@click.group("model", short_help="Train, evaluate and run the paper's reference network.")
+@click.group("model", cls=CommandGroup, short_help="Train, evaluate and run the paper's reference network.")
 def command() -> None:
     """PyTorch reference model of the paper (SegNet, permutation-equivariant multi-view)."""
 

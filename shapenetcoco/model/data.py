@@ -1,4 +1,4 @@
-"""Datasets over the data contract (README "Data format"), in the paper's target layout.
+"""Datasets over the data contract (docs/format.md), in the paper's target layout.
 
 One view gives the input ``rgb`` (3, H, W) float in [0, 1] (``Color_00.png``) and
 the ``target`` (11, H, W) float::

@@ -24,6 +24,7 @@ from ..dataset import contract
 from ..meshes import prepare
 from ..dataset import manifest as mf
 from .blender import RenderError, WorkerProcess
+from .defaults import GENERATE
 from .settings import RenderSettings
 from ..sources.items import MeshItem
 
@@ -51,8 +52,8 @@ class BuildSpec:
     out: str
     render: RenderSettings
     split_of: dict[str, str]
-    device: str = "cpu"
-    timeout: float = 900.0
+    device: str = GENERATE["device"]
+    timeout: float = GENERATE["timeout"]
     background: dict | None = None
     opened: object = field(default=None, compare=False, repr=False)
 

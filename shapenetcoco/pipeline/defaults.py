@@ -7,7 +7,7 @@
   which the worker and ``settings.RenderSettings`` both read.
 - **Command-line defaults** of ``generate`` that are not part of a preset: :data:`GENERATE`.
   The click options and ``settings.RunSettings`` read them (the embedded default's
-  instance count is ``sources.procedural``'s); docs/cli.md
+  instance count is ``sources.catalog``'s); docs/cli.md
   is generated from the click options, and tests/test_defaults.py checks each entry against
   the value each of them uses.
 """
@@ -17,14 +17,13 @@ from __future__ import annotations
 import json
 
 from ..errors import UserError
-from ..sources.catalog import MANIFESTS
-from ..sources.procedural import DEFAULT_INSTANCES
+from ..sources.catalog import MANIFESTS, PROCEDURAL_INSTANCES
 from .job import DEFAULTS as JOB_DEFAULTS
 
 GENERATE = {
     "variant": "coco",                       # --variant: the preset
     "categories": "cars,chairs,airplanes",   # --categories, for --shapenet and the embedded default
-    "limit": DEFAULT_INSTANCES,              # --limit of the embedded default: instances per category
+    "limit": PROCEDURAL_INSTANCES,           # --limit of the embedded default: instances per category
     "quality": "default",                    # --quality: the preset as it is
     "lighting": "auto",                      # --lighting
     "split": "0.8,0.1,0.1",                  # --split: train, val, test fractions by hash

@@ -4,7 +4,7 @@ its files into a temporary folder, move it into place, then list it in the manif
 The unit of work is ``build.build_instance``; executors (``pipeline/executors.py``) run it
 where they like; this driver alone installs results and writes the manifest.
 
-Layout and guarantees (README "Data format", "Failure behaviour"):
+Layout and guarantees (docs/format.md, docs/failures.md):
 
 - an instance is built in ``OUT/.partial/<synset>_<model_id>/`` and renamed
   into ``OUT/<split>/<synset>/<model_id>/`` only when every file is written;
@@ -35,8 +35,8 @@ from .. import __version__
 from ..dataset import contract
 from ..dataset import manifest as mf
 from ..dataset.exr import ExrError
-from ..dataset.out import (DatasetMismatch, check_or_write_dataset, clear_partial, hold_lock, make_partial,
-                           only_view_files, sweep_unlisted, write_index)
+from ..dataset.out import (DatasetMismatch, OutUnusable, check_or_write_dataset, clear_partial, hold_lock,
+                           make_partial, only_view_files, sweep_unlisted, write_index)
 from ..sources.items import MeshItem
 from .blender import RenderError
 from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
@@ -131,7 +131,17 @@ class Generator:
 
     def prepare_out(self) -> set[str]:
         """Create and lock OUT, check dataset.json, rewrite the manifest with one line per
-        finished instance, clear everything unlisted; return the finished keys."""
+        finished instance, clear everything unlisted; return the finished keys. An OS error on
+        the way (a file where a folder goes, a lock file of another user, a full disk) is
+        :class:`OutUnusable`, naming OUT and the reason; nothing listed is touched."""
+        try:
+            return self._prepare_out()
+        except OSError as exc:
+            where = f" ({exc.filename})" if exc.filename else ""
+            raise OutUnusable(f"{self.out} cannot be prepared for this run: {exc.strerror or exc}{where}; "
+                              "fix or free it, or choose another OUT folder") from exc
+
+    def _prepare_out(self) -> set[str]:
         out = self.out
         out.mkdir(parents=True, exist_ok=True)
         self.lock_file = hold_lock(out)

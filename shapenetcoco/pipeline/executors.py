@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from .build import Built, BuildSpec, RemoteError, build_instance, failure_reason
+from ..errors import ArgError
 from .blender import WorkerProcess
 from .settings import RunSettings
 from ..sources.items import MeshItem
@@ -116,14 +117,18 @@ class RayExecutor:
 
         started_here = not ray.is_initialized()
         if started_here:
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
-                     ignore_reinit_error=True)
+            try:
+                ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
+                         ignore_reinit_error=True)
+            except ConnectionError as exc:
+                raise ArgError("--ray-address", f"cannot join the Ray cluster at {self.address}: {exc}") from None
         try:
             resources = ray.cluster_resources()
             gpus = int(resources.get("GPU", 0))
             if self.gpus_per_task and not gpus:
                 if not self.device_auto:
-                    raise RuntimeError("--device asks for GPUs but the Ray cluster has none (ray status)")
+                    raise ArgError("--device", "asks for GPUs but the Ray cluster has none (ray status); use "
+                                   "--device cpu or auto")
                 self.gpus_per_task = 0.0  # --device auto: the actors render on their CPUs
             slots = self.workers or max(1, int(resources.get("CPU", 1) // max(self.threads, 1)))
             if self.gpus_per_task:  # an actor waiting for a GPU that never frees would hang the run

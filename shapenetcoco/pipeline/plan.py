@@ -19,7 +19,7 @@ import hashlib
 import numpy as np
 
 from ..geometry import cameras
-from .job import JOB_VERSION, check_job
+from .job import DEFAULTS, JOB_VERSION, check_job
 from ..meshes.prepare import PreparedMesh
 from .settings import RenderSettings
 from ..sources.items import MeshItem
@@ -33,7 +33,7 @@ def stream(seed: int, key: str, purpose: str) -> np.random.Generator:
 def lighting_mode(settings: RenderSettings) -> str:
     """``"environment"`` (the panorama lights the object) or ``"camera"`` (the preset's
     camera-relative lights); ``auto`` picks the panorama when the backgrounds are panoramas."""
-    mode = getattr(settings, "lighting", "auto")
+    mode = settings.lighting
     if mode == "auto":
         return "environment" if (settings.background or {}).get("kind") == "panoramas" else "camera"
     return mode
@@ -55,7 +55,7 @@ def environment(background, spec: dict, world_to_camera: np.ndarray) -> dict:
 
 
 def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,
-              background=None, *, device: str = "cpu") -> tuple[dict, list[dict], list]:
+              background=None, *, device: str = DEFAULTS["render.device"]) -> tuple[dict, list[dict], list]:
     """The job of one instance, per-view metadata, and per-view background images.
 
     Returns (job, views_meta, backgrounds) where views_meta[i] holds the

@@ -25,6 +25,7 @@ from typing import Iterable
 from ..dataset.jsonfile import read_json
 from ..errors import UserError
 
+
 class CategoryError(UserError, ValueError):
     """A category name, synset or --categories-file entry that cannot be used."""
 
@@ -55,6 +56,9 @@ def categories() -> dict[str, Category]:
                                 tuple(c.get("coco_names", ()))) for c in data["categories"]}
 
 
+PROCEDURAL_INSTANCES = 4  # instances per category of the embedded default without --limit
+
+
 def procedural_names() -> tuple[str, ...]:
     return tuple(json.loads((MANIFESTS / "categories.json").read_text())["procedural"])
 
@@ -62,12 +66,12 @@ def procedural_names() -> tuple[str, ...]:
 def slug(name: str) -> str:
     """A folder id of a category name: accents dropped, lower case, runs of anything but
     ``[a-z0-9_-]`` as one ``_``, no ``_`` or ``-`` at either end, at most 64 characters;
-    ValueError when nothing is left."""
+    CategoryError when nothing is left."""
     text = unicodedata.normalize("NFKD", name).encode("ascii", "ignore").decode().lower()
     text = re.sub(r"[^a-z0-9_-]+", "_", text).strip("_-")[:SLUG_MAX].strip("_-")
     if not text:
         raise CategoryError(f"{name!r} has no letter or digit to name its folder; give NAME=SYNSET "
-                         "(e.g. mugs=03797390)")
+                            "(e.g. mugs=03797390)")
     return text
 
 
@@ -81,7 +85,7 @@ def _find(key: str, pool: Iterable[Category]) -> Category | None:
 def resolve_category(name: str, extra: Iterable[Category] = ()) -> Category:
     """A known category by name, alias or synset: ``extra`` (a ``--categories-file``) first, then
     manifests/categories.json; a bare synset id (8 digits) of neither is a category of its own
-    (named by it). ValueError listing the known names otherwise."""
+    (named by it). CategoryError listing the known names otherwise."""
     key = name.strip().lower()
     found = _find(key, extra) or _find(key, categories().values())
     if found is not None:
@@ -90,14 +94,14 @@ def resolve_category(name: str, extra: Iterable[Category] = ()) -> Category:
         return Category(key, key, (), (), "synset", builtin=False)
     known = ", ".join(sorted({*categories(), *(c.name for c in extra)}))
     raise CategoryError(f"unknown category {name!r} (known: {known}, or a synset id; add others with "
-                     "--categories-file)")
+                        "--categories-file)")
 
 
 def category_for(text: str, extra: Iterable[Category] = ()) -> Category:
     """The category of ``--category``: a known one (:func:`resolve_category`), ``NAME=SYNSET``, or
     any other name, whose folder is the slug of the name (:func:`slug`). A known name keeps its
     synset: ``NAME=SYNSET`` with another synset, or a table synset under another name, is a
-    ValueError."""
+    CategoryError."""
     extra = tuple(extra)
     name, sep, synset = (part.strip() for part in str(text).partition("="))
     if not name:
@@ -118,7 +122,7 @@ def category_for(text: str, extra: Iterable[Category] = ()) -> Category:
     owner = _find(synset, extra) or _find(synset, categories().values())
     if owner is not None and (known is None or owner.name != known.name):
         raise CategoryError(f"{synset} is the synset of {owner.name}; use --category {owner.name} "
-                         "or another synset")
+                            "or another synset")
     if known is not None and known.synset == synset:
         return known
     return Category(known.name if known else name, synset, known.aliases if known else (),
@@ -138,14 +142,14 @@ def load_categories_file(path: str | Path) -> tuple[Category, ...]:
     """The categories of a ``--categories-file``: JSON, ``{"categories": [...]}`` (the form of
     manifests/categories.json) or a bare list, each ``{"name", "synset"?, "aliases"?,
     "coco_names"?}`` (keys starting with ``_`` are comments). A name of the table keeps its
-    synset; names, aliases and synsets are unique in the file. ValueError naming the file
+    synset; names, aliases and synsets are unique in the file. CategoryError naming the file
     (and the entry) otherwise."""
     path = Path(path)
     data = read_json(path, CategoryError)
     entries = data.get("categories") if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
         raise CategoryError(f"{path}: expected {{\"categories\": [{{\"name\": ..., \"synset\": ...}}, ...]}} "
-                         "or a list of such entries")
+                            "or a list of such entries")
     found: list[Category] = []
     seen: dict[str, str] = {}  # lower-cased name, alias or synset -> the entry's name
     for number, entry in enumerate(entries, 1):
@@ -178,7 +182,7 @@ def load_categories_file(path: str | Path) -> tuple[Category, ...]:
         owner = _find(folder, categories().values()) if kind == "synset" else None
         if owner is not None and owner.name.lower() != name.lower() and table is None:
             raise CategoryError(f"{where}: {folder} is the synset of {owner.name} in manifests/categories.json; "
-                             f"name the entry {owner.name} to give it other aliases or COCO names")
+                                f"name the entry {owner.name} to give it other aliases or COCO names")
         for key in {name.lower(), folder, *(a.lower() for a in aliases)}:
             if key in seen:
                 raise CategoryError(f"{where}: {key!r} is also used by {seen[key]!r}")

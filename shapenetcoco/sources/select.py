@@ -221,15 +221,18 @@ def bop_source(bop_dir, category, extra, per_object: bool, limit, orient) -> tup
                                "units": bop.UNITS, **fields, "up": orient[0], "front": orient[1]}
 
 
-def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, *, up=None,
-               front=None, categories_file=None, bop_dir=None, per_object=False) -> tuple[list, list, dict]:
+def find_items(source: SourceOptions) -> tuple[list, list, dict]:
     """(items, categories, source description) of ``--shapenet``, ``--meshes``, ``--bop`` or the
     embedded default.
 
-    ``shapenet_dir``: None, one path, or the values of ``--shapenet`` (see :func:`parse_shapenet`);
-    ``up``/``front``: the ``--meshes``/``--bop`` axes (``items.orientation``); ``categories_file``:
-    a ``--categories-file`` adding categories. Roots are recorded as given.
+    ``source.shapenet``: None, one path, or the values of ``--shapenet`` (see
+    :func:`parse_shapenet`); ``up``/``front``: the ``--meshes``/``--bop`` axes
+    (``items.orientation``); ``categories_file``: a ``--categories-file`` adding categories.
+    Roots are recorded as given.
     """
+    shapenet_dir, mesh_dir, bop_dir = source.shapenet, source.meshes, source.bop
+    category, categories, limit, seed = source.category, source.categories, source.limit, source.seed
+    up, front, categories_file, per_object = source.up, source.front, source.categories_file, source.per_object
     if limit is not None and limit < 1:
         raise ArgError("--limit", f"must be >= 1, got {limit}")
     if isinstance(shapenet_dir, (str, Path)):
@@ -285,7 +288,7 @@ def find_items(shapenet_dir, mesh_dir, category, categories, limit, seed, *, up=
                            f"use --shapenet or --meshes for {cat.name}")
     from . import procedural
 
-    n = limit if limit is not None else procedural.DEFAULT_INSTANCES
+    n = limit if limit is not None else catalog.PROCEDURAL_INSTANCES
     for cat in cats:
         for index in range(n):
             items.append(MeshItem(cat.name, cat.synset, procedural.model_id(cat.name, index, seed),
@@ -357,8 +360,11 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
         raise ArgError("--split-file", f"{split_file} is not a file")
     try:
         mapping = splits.read_split_file(Path(split_file))
+        digest = hashlib.sha256(Path(split_file).read_bytes()).hexdigest()
     except (splits.SplitError, UnicodeDecodeError) as exc:
         raise ArgError("--split-file", str(exc)) from None
+    except OSError as exc:
+        raise ArgError("--split-file", f"{split_file} cannot be read ({exc.strerror or exc})") from None
     split_of = splits.assign_from_file(keys, mapping)
     items = [i for i in items if i.key in split_of]
     if not items:
@@ -368,7 +374,7 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
     warnings = [f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
                 f"(first: {unknown[0]}); they are ignored"] if unknown else []
     desc = {"file": str(Path(split_file)),  # as given: no path of this machine
-            "sha256": hashlib.sha256(Path(split_file).read_bytes()).hexdigest()}
+            "sha256": digest}
     return items, split_of, desc, warnings
 
 
@@ -378,10 +384,7 @@ def select(source: SourceOptions, *, backgrounds: str, coco_annotations=None, sp
     ``source``'s items, the ``backgrounds`` kind or folder (photos showing the categories of
     ``coco_annotations`` left out), the ``--split`` fractions or the ``--split-file``."""
     parse_fractions(split_text)  # before scanning a large source tree
-    items, cats, source = find_items(source.shapenet, source.meshes, source.category, source.categories,
-                                     source.limit, source.seed, up=source.up, front=source.front,
-                                     categories_file=source.categories_file, bop_dir=source.bop,
-                                     per_object=source.per_object)
+    items, cats, found = find_items(source)
     background = open_backgrounds(backgrounds, coco_annotations, cats)
     items, split_of, split, warnings = assign_splits(items, split_text, split_file)
-    return Selection(items, cats, split_of, background, source, split, warnings)
+    return Selection(items, cats, split_of, background, found, split, warnings)

@@ -10,7 +10,7 @@ Checks (docs/accuracy.md gives each tolerance and the measurement behind it):
   maps quantised; Color_00 is the background away from the object (white, or
   the recorded photo when its source is at hand); no NaN or Inf;
 - cameras: K equals dataset.json's; world_to_camera is rigid and the inverse
-  of camera_to_world; "position"/"rotation" agree with it (README "Cameras");
+  of camera_to_world; "position"/"rotation" agree with it (docs/format.md, docs/design.md "Camera records");
 - geometry: every pixel's NOCS point, mapped to the world, projects back onto
   that pixel at the recorded depth; points of one view that another view sees
   unoccluded agree with its depth; the DLT of the NOCS correspondences
@@ -105,7 +105,7 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes checking instances.")
 @click.option("--meshes", "mesh_root", type=click.Path(path_type=Path),
               help="Folder of the source meshes when they moved: DIR/<synset>/<model_id>/model.obj "
-                   "(ShapeNet), DIR/<model_id>/model.obj, DIR/<model_id>.<ext>, ... (README \"Verify\").")
+                   "(ShapeNet), DIR/<model_id>/model.obj, DIR/<model_id>.<ext>, ... (docs/accuracy.md, \"Meshes for the Chamfer check\").")
 @click.option("--chamfer-max", type=float, default=Tolerances.chamfer_to_mesh_x100, show_default=True,
               help="Largest one-way Chamfer x100 from the views' union to the mesh surface "
                    "(docs/accuracy.md, \"Verify tolerances\").")

@@ -66,7 +66,6 @@ __all__ = [
 ]
 
 PROCEDURAL_CATEGORIES = ("cars", "chairs", "airplanes")
-DEFAULT_INSTANCES = 4  # instances per category of the embedded default without --limit
 
 
 def _key(category: str, index: int, seed: int) -> str:
