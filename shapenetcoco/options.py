@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from .dataset import contract
+from .dataset.jsonfile import JsonFileError, read_json
 from .dataset.out import foreign_partial
 from .pipeline import defaults
 from .pipeline.defaults import GENERATE
@@ -103,8 +104,6 @@ def check_out(out: Path) -> None:
 
 def check_out_is_ours(out: Path) -> None:
     """An existing OUT must be empty or a shapenetcoco dataset (dataset.json of ours)."""
-    import json
-
     try:
         entries = sorted(os.listdir(out))
     except OSError as exc:
@@ -122,8 +121,8 @@ def check_out_is_ours(out: Path) -> None:
         raise ArgError("OUT", f"{out} is not empty and not a shapenetcoco dataset (found: {shown}); "
                        "generate writes only into a new or empty folder, or resumes its own datasets")
     try:
-        record = json.loads(meta.read_text())
-    except (OSError, ValueError):
+        record = read_json(meta, limit="dataset")
+    except JsonFileError:
         return  # unreadable: the resume check names it
     if not (isinstance(record, dict) and str(record.get("format", "")).startswith("shapenetcoco-")):
         raise ArgError("OUT", f"{meta} is not a shapenetcoco dataset record; use a new or empty folder")

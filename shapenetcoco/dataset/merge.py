@@ -3,7 +3,6 @@ dataset whose manifest, splits and dataset.json are those a single run would hav
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import stat
@@ -33,7 +32,7 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
     failures = path / contract.FAILURES
     if failures.exists() and failures.read_text().strip():
         raise MergeError(f"{path} has failed instances ({failures}); fix them or re-run before merging")
-    meta = read_json(meta_path, MergeError)
+    meta = read_json(meta_path, MergeError, limit="dataset")
     if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
         raise MergeError(f"{meta_path}: not a shapenetcoco dataset.json (no config)")
     return meta, mf.read_lines(path / contract.MANIFEST)

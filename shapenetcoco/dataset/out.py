@@ -22,6 +22,7 @@ from pathlib import Path
 from ..errors import UserError
 from . import contract
 from . import manifest as mf
+from .jsonfile import JsonFileError, read_json
 
 
 class DatasetMismatch(UserError, ValueError):
@@ -65,14 +66,17 @@ def check_or_write_dataset(out: Path, record: dict) -> None:
     path = out / contract.DATASET_JSON
     if path.exists():
         try:
-            old = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise DatasetMismatch(f"{path} is unreadable ({exc}); use a new OUT folder") from exc
+            old = read_json(path, limit="dataset")
+        except JsonFileError as exc:
+            raise DatasetMismatch(f"{exc}; use a new OUT folder") from None
         if not isinstance(old, dict) or old.get("format") != contract.FORMAT:
             found = old.get("format") if isinstance(old, dict) else None
             raise DatasetMismatch(f"{out} holds a dataset of format {found!r}; this version writes "
                                   f"{contract.FORMAT!r} and cannot resume it: use a new OUT folder "
                                   "(or the version that made it)")
+        if not isinstance(old.get("config"), dict):
+            raise DatasetMismatch(f"{path} has no config object (a damaged or hand-edited record): its "
+                                  "settings cannot be checked, so it is not resumed; use a new OUT folder")
         if old.get("config") != record["config"]:
             changed = sorted(k for k in set(old.get("config", {})) | set(record["config"])
                              if old.get("config", {}).get(k) != record["config"].get(k))

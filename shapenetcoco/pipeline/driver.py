@@ -134,12 +134,21 @@ class Generator:
         finished instance, clear everything unlisted; return the finished keys. An OS error on
         the way (a file where a folder goes, a lock file of another user, a full disk) is
         :class:`OutUnusable`, naming OUT and the reason; nothing listed is touched."""
+        lock = self.out / contract.LOCK
+        had_lock = lock.exists() or lock.is_symlink()
         try:
             return self._prepare_out()
-        except OSError as exc:
-            where = f" ({exc.filename})" if exc.filename else ""
-            raise OutUnusable(f"{self.out} cannot be prepared for this run: {exc.strerror or exc}{where}; "
-                              "fix or free it, or choose another OUT folder") from exc
+        except BaseException as exc:
+            if getattr(self, "lock_file", None) is not None:  # refused: leave no lock of ours behind
+                self.lock_file.close()
+                self.lock_file = None
+                if not had_lock:
+                    lock.unlink(missing_ok=True)
+            if isinstance(exc, OSError):
+                where = f" ({exc.filename})" if exc.filename else ""
+                raise OutUnusable(f"{self.out} cannot be prepared for this run: {exc.strerror or exc}{where}; "
+                                  "fix or free it, or choose another OUT folder") from exc
+            raise
 
     def _prepare_out(self) -> set[str]:
         out = self.out

@@ -14,6 +14,7 @@ import os
 import stat
 from pathlib import Path
 
+from ..dataset.jsonfile import parse_json
 from ..sources import catalog
 from ..dataset import contract
 from .report import Report
@@ -63,7 +64,7 @@ def read_dataset(out: Path, report: Report) -> tuple[dict | None, list[dict]]:
     is kept (so splits and counts still agree) but marked ``UNSAFE``, with one problem line."""
     meta = None
     try:
-        meta = json.loads(read_regular(out / contract.DATASET_JSON))
+        meta = parse_json(read_regular(out / contract.DATASET_JSON), contract.DATASET_JSON)
         if not isinstance(meta, dict):
             report.add("dataset.json", "structure", "is not a JSON object")
             meta = None

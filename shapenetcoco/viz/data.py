@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset import jsonfile
 from ..errors import UserError
 from ..dataset import contract
 from ..dataset.contract import frame_name
@@ -57,15 +58,10 @@ def kind_of(path: Path) -> str:
 
 
 def read_json(path: Path) -> dict:
-    try:
-        data = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise PreviewError(f"{path}: missing file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PreviewError(f"{path}: corrupt JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise PreviewError(f"{path}: corrupt JSON (expected an object)")
-    return data
+    """A JSON object of the dataset (dataset.json, a Camera.json), read by the bounded reader."""
+    if not Path(path).exists():
+        raise PreviewError(f"{path}: missing file")
+    return jsonfile.read_json(path, PreviewError, expect=dict, limit="dataset")
 
 
 def read_manifest(path: Path) -> list[dict]:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
+from ...dataset.jsonfile import read_json
 from .base import BackgroundError
 
 
@@ -22,15 +22,9 @@ def _load_coco(path: Path, exclude_names: Sequence[str]) -> tuple[set[str], set[
     def bad(what: str) -> BackgroundError:
         return BackgroundError(f"malformed COCO annotation file {path}: {what}")
 
-    try:
-        with open(path, "rb") as f:
-            data = json.load(f)
-    except FileNotFoundError:
-        raise BackgroundError(f"COCO annotation file {path} does not exist") from None
-    except OSError as exc:
-        raise BackgroundError(f"cannot read COCO annotation file {path}: {exc}") from None
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise bad(f"not valid JSON ({exc})") from None
+    if not Path(path).exists():
+        raise BackgroundError(f"COCO annotation file {path} does not exist")
+    data = read_json(path, BackgroundError, limit="annotations")
     if not isinstance(data, dict):
         raise bad(f"top level is a JSON {type(data).__name__}, expected an object with "
                   "'images', 'annotations' and 'categories'")

@@ -16,7 +16,6 @@ with :func:`importlib.util.find_spec`, never imported.
 from __future__ import annotations
 
 import importlib.util
-import json
 import math
 import os
 import warnings
@@ -25,6 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ...dataset.jsonfile import read_json
 from .base import (
     PHOTO_EXTENSIONS,
     PHOTO_SCALE_RANGE,
@@ -217,10 +217,7 @@ class PhotoFolder(BackgroundSource):
         path = self.root / LICENSES_FILE
         if not path.is_file():
             return None
-        try:
-            table = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise BackgroundError(f"cannot read the licence table {path}: {exc}") from None
+        table = read_json(path, BackgroundError)
         if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
             raise BackgroundError(f"licence table {path} must be a JSON object of relative path -> licence name")
         counts: dict[str, int] = {}

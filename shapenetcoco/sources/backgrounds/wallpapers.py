@@ -34,6 +34,7 @@ import tarfile
 import tempfile
 from pathlib import Path, PurePosixPath
 
+from ...dataset.jsonfile import JsonFileError, read_json
 from .base import PHOTO_EXTENSIONS, BackgroundError
 from .photos import LICENSES_FILE
 
@@ -149,8 +150,8 @@ def _download(workdir: Path) -> Path:
 
 def _complete(dest: Path) -> bool:
     try:
-        table = json.loads((dest / LICENSES_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        table = read_json(dest / LICENSES_FILE, expect=dict)
+    except JsonFileError:
         return False
     return isinstance(table, dict) and bool(table) and all((dest / k).is_file() for k in table) \
         and (dest / "copyright").is_file()
