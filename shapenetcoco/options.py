@@ -141,6 +141,7 @@ def check_out_apart(out: Path, roots: list[tuple[str, Path]]) -> None:
 
 
 SIZE_RANGE = (8, 16384)  # pixels, each side
+MAX_DISTANCE = 1000.0  # camera distance, bounding-box diagonals
 
 
 def image_size(preset: dict, width: int | None, height: int | None) -> tuple[int, int]:
@@ -259,6 +260,9 @@ def render_settings(variant: str, *, views=None, width=None, height=None, focal=
     if config["distance"][0] <= 0.5:
         raise ArgError("--distance", "must be more than 0.5 diagonals (the camera would be inside the object), "
                        f"got {shown['distance']}")
+    if config["distance"][1] > MAX_DISTANCE:
+        raise ArgError("--distance", f"must be at most {MAX_DISTANCE:g} diagonals (the object would be less than "
+                       f"a pixel), got {shown['distance']}")
     if not (-90 <= config["elevation"][0] and config["elevation"][1] <= 90):
         raise ArgError("--elevation", f"must lie within [-90, 90] degrees, got {shown['elevation']}")
     if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):

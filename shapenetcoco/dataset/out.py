@@ -93,6 +93,8 @@ def foreign_partial(out) -> str | None:
     partial = Path(out) / contract.PARTIAL_DIR
     if not (partial.exists() or partial.is_symlink()):
         return None
+    if partial.is_dir() and not partial.is_symlink() and not any(partial.iterdir()):
+        return None  # empty: a run killed between making it and marking it; nothing in it to lose
     if partial.is_symlink() or not partial.is_dir() or not (partial / contract.PARTIAL_MARK).is_file():
         return (f"{partial} was not made by this version of shapenetcoco (it holds no {contract.PARTIAL_MARK}); "
                 "if it holds only unfinished instances of an earlier run, delete it, else move it away; "
@@ -106,7 +108,22 @@ def clear_partial(out: Path) -> None:
     problem = foreign_partial(out)
     if problem:
         raise DatasetMismatch(problem)
-    shutil.rmtree(Path(out) / contract.PARTIAL_DIR, ignore_errors=True)
+    partial = Path(out) / contract.PARTIAL_DIR
+    if not partial.is_dir():
+        return
+    # the mark goes last: a run killed on the way leaves a marked folder or an empty one,
+    # both still this tool's to clear
+    for entry in partial.iterdir():
+        if entry.name == contract.PARTIAL_MARK:
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+    if any(entry.name != contract.PARTIAL_MARK for entry in partial.iterdir()):
+        return  # something could not be removed: the mark stays, the next run clears it again
+    (partial / contract.PARTIAL_MARK).unlink(missing_ok=True)
+    partial.rmdir()
 
 
 def make_partial(out: Path) -> None:

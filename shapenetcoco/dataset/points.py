@@ -50,7 +50,7 @@ def points_from(path: Path) -> np.ndarray:
             raise PointSetError(f"{path} holds no frame_*_Layers.exr (not an instance folder)")
         return np.concatenate([view_points(v) for v in views])
     if not path.is_file():
-        raise PointSetError(f"{path} does not exist")
+        raise PointSetError(f"{path} is not a regular file" if path.exists() else f"{path} does not exist")
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":

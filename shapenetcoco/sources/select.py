@@ -245,6 +245,9 @@ def find_items(source: SourceOptions) -> tuple[list, list, dict]:
                        f"{'--meshes' if mesh_dir is not None else '--shapenet'})")
     if per_object and bop_dir is None:
         raise ArgError("--per-object", "only with --bop")
+    if category is not None and mesh_dir is None and bop_dir is None:
+        raise ArgError("--category", f"only with --meshes or --bop (got {category!r}); "
+                       "name the categories of --shapenet and the embedded default with --categories")
     orient = orientation(up, front, mesh_dir is not None or bop_dir is not None)
     extra = read_categories_file(categories_file)
     items: list[MeshItem] = []
@@ -361,8 +364,10 @@ def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[l
     try:
         mapping = splits.read_split_file(Path(split_file))
         digest = hashlib.sha256(Path(split_file).read_bytes()).hexdigest()
-    except (splits.SplitError, UnicodeDecodeError) as exc:
+    except splits.SplitError as exc:
         raise ArgError("--split-file", str(exc)) from None
+    except UnicodeDecodeError:
+        raise ArgError("--split-file", f"{split_file} is not UTF-8 text") from None
     except OSError as exc:
         raise ArgError("--split-file", f"{split_file} cannot be read ({exc.strerror or exc})") from None
     split_of = splits.assign_from_file(keys, mapping)

@@ -209,3 +209,18 @@ def test_a_partial_folder_a_killed_run_left_is_cleared(tmp_path):
     (out / ".partial" / ".shapenetcoco-partial").touch()
     run_cli("generate", out, "--limit", 1, "--categories", "cars", "--views", 1, *SMALL, check=0)
     assert not (out / ".partial").exists() and len(instances(out)) == 1
+
+
+def test_an_empty_partial_folder_is_a_killed_runs_own(tmp_path):
+    """A run killed between making OUT/.partial and marking it leaves it empty: the next run
+    takes it (nothing in it to lose), while anything in an unmarked one is refused."""
+    from shapenetcoco.dataset.out import clear_partial, foreign_partial
+
+    partial = tmp_path / ".partial"
+    partial.mkdir()
+    assert foreign_partial(tmp_path) is None
+    clear_partial(tmp_path)
+    assert not partial.exists()
+    partial.mkdir()
+    (partial / "notes.txt").write_text("mine")
+    assert "was not made by this version" in foreign_partial(tmp_path)
