@@ -23,6 +23,10 @@ LIMITS = {  # bytes, by what the file is
     "table": 16 * MB,          # --categories-file, LICENSES.json, BOP models_info.json
     "annotations": 4096 * MB,  # --coco-annotations (instances_train2017.json is 448 MB)
 }
+# kinds whose parsed value is also walked for MAX_DEPTH; the COCO annotations are not (the walk
+# costs a third of the parse there): the parser's own recursion bound caps their depth, and
+# their reader checks every entry's shape
+WALKED = {"dataset", "table"}
 
 
 def _size(n: int) -> str:
@@ -34,24 +38,27 @@ class JsonFileError(UserError, ValueError):
 
 
 def depth(value) -> int:
-    """Nesting depth of a parsed JSON value (a scalar 0, ``[]`` 1), without recursion."""
-    deepest, todo = 0, [(value, 0)]
+    """Nesting depth of a parsed JSON value (a scalar 0, ``[]`` 1), without recursion; it stops
+    counting past :data:`MAX_DEPTH`. Only containers are visited (the scalars are most of a
+    large file)."""
+    if not isinstance(value, (dict, list)):
+        return 0
+    deepest, todo = 1, [(value, 1)]
     while todo:
         item, level = todo.pop()
-        if isinstance(item, dict):
-            item = item.values()
-        elif not isinstance(item, list):
-            deepest = max(deepest, level)
-            continue
-        deepest = max(deepest, level + 1)
-        if level + 1 > MAX_DEPTH:
-            return level + 1
-        todo.extend((child, level + 1) for child in item)
+        inner = [c for c in (item.values() if isinstance(item, dict) else item) if isinstance(c, (dict, list))]
+        if inner:
+            if level + 1 > MAX_DEPTH:
+                return level + 1
+            deepest = max(deepest, level + 1)
+            todo.extend((child, level + 1) for child in inner)
     return deepest
 
 
-def parse_json(text: str | bytes, where: str, error: type[Exception] = JsonFileError, expect: type | None = None):
-    """The JSON value of ``text`` (read from ``where``), checked as :func:`read_json` checks a file."""
+def parse_json(text: str | bytes, where: str, error: type[Exception] = JsonFileError, expect: type | None = None,
+               walk: bool = True):
+    """The JSON value of ``text`` (read from ``where``), checked as :func:`read_json` checks a file
+    (``walk``: also for :data:`MAX_DEPTH`)."""
     try:
         value = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -60,7 +67,7 @@ def parse_json(text: str | bytes, where: str, error: type[Exception] = JsonFileE
         raise error(f"{where}: not UTF-8 text") from None
     except RecursionError:
         raise error(f"{where}: nested deeper than {MAX_DEPTH} levels") from None
-    if depth(value) > MAX_DEPTH:
+    if walk and depth(value) > MAX_DEPTH:
         raise error(f"{where}: nested deeper than {MAX_DEPTH} levels")
     if expect is not None and not isinstance(value, expect):
         names = {dict: "object", list: "list", str: "string", int: "number", float: "number", bool: "boolean"}
@@ -101,4 +108,4 @@ def read_json(path: str | Path, error: type[Exception] = JsonFileError, *, expec
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         raise error(f"{path}: not UTF-8 text") from None
-    return parse_json(text, str(path), error, expect)
+    return parse_json(text, str(path), error, expect, walk=limit in WALKED)

@@ -200,14 +200,18 @@ class Generator:
         if not final.resolve().is_relative_to(self.out.resolve()):
             raise ValueError(f"model id {record['model_id']!r} would leave the output folder")
         with self.lock:
-            if source.exists():
-                dest = self.out / contract.source_rel(key)
-                dest.parent.mkdir(parents=True, exist_ok=True)
-                shutil.rmtree(dest, ignore_errors=True)
-                os.replace(source, dest)
+            dest = self.out / contract.source_rel(key)
+            if source.exists() and (dest.exists() or dest.is_symlink()):
+                # prepare_out swept every unlisted sources/ folder whose job file proved it ours
+                raise ValueError(f"{dest} exists and holds files shapenetcoco did not write; "
+                                 "move it away and run the same command again")
             job_dest = self.out / contract.job_rel(key)
             job_dest.parent.mkdir(parents=True, exist_ok=True)
+            # the job first: it is the record that makes the sources folder ours if the run dies here
             os.replace(partial / "job.stored.json", job_dest)
+            if source.exists():
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(source, dest)
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists() or final.is_symlink():
                 if final.is_symlink() or not final.is_dir() or not only_view_files(final):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -224,3 +225,41 @@ def test_an_empty_partial_folder_is_a_killed_runs_own(tmp_path):
     partial.mkdir()
     (partial / "notes.txt").write_text("mine")
     assert "was not made by this version" in foreign_partial(tmp_path)
+
+
+def test_install_never_replaces_a_sources_folder_it_cannot_prove_its_own(tmp_path):
+    """OUT/sources/<key>/ is removed only by the sweep, when its job file proves a run made it;
+    one without (a user's files) stops that instance, untouched, and is never listed."""
+    from shapenetcoco import options
+    from shapenetcoco.pipeline.build import Built, partial_dir
+    from shapenetcoco.pipeline.driver import Generator
+    from shapenetcoco.sources.select import SourceOptions, find_items
+
+    items, cats, source = find_items(SourceOptions(categories="cars", limit=1))
+    item = items[0]
+    gen = Generator(tmp_path / "out", options.render_settings("plain").replace(source=source), items,
+                    {item.key: "train"}, progress=False, synsets=(item.synset,))
+    gen.prepare_out()
+
+    def built() -> Built:
+        partial = partial_dir(gen.out, item.key)
+        (partial / "instance").mkdir(parents=True)
+        (partial / "instance" / "frame_00000000_Camera.json").write_text("{}")
+        (partial / "source").mkdir()
+        (partial / "source" / "model.obj").write_text("v 0 0 0\n")
+        (partial / "job.stored.json").write_text("{}")
+        return Built(str(partial), {"split": "train", "synset": item.synset, "model_id": item.model_id}, {})
+
+    theirs = gen.out / "sources" / item.synset / item.model_id
+    theirs.mkdir(parents=True)
+    (theirs / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="holds files shapenetcoco did not write"):
+        gen.install(built())
+    assert (theirs / "notes.txt").read_text() == "mine" and sorted(os.listdir(theirs)) == ["notes.txt"]
+    assert (gen.out / "manifest.jsonl").read_text() == ""
+    shutil.rmtree(partial_dir(gen.out, item.key))
+    shutil.rmtree(theirs)
+    gen.install(built())  # the folder gone: the instance goes in, job first
+    assert (theirs / "model.obj").is_file() and (gen.out / "jobs" / item.synset / f"{item.model_id}.json").is_file()
+    assert len((gen.out / "manifest.jsonl").read_text().splitlines()) == 1
+    gen.lock_file.close()
