@@ -34,6 +34,28 @@ def preset_values(key: str, between: str = " ", sep: str = ", ") -> str:
     return sep.join(f"{v}{between}{defaults.load_preset(v)[key]}" for v in defaults.preset_names())
 
 
+class Once(click.Option):
+    """An option that takes one value. Given twice in one command line, click alone keeps the
+    last silently; this one reads every occurrence and refuses a second (an ArgError: one
+    line, exit 2), with ``hint`` saying what to give instead. Not for flags."""
+
+    def __init__(self, *decls, hint: str = "give it once", **attrs):
+        super().__init__(*decls, **attrs)
+        self.hint = hint
+
+    def add_to_parser(self, parser, ctx) -> None:
+        # "append": the parser keeps each occurrence (a list), checked in process_value
+        parser.add_option(obj=self, opts=self.opts, dest=self.name, action="append", nargs=self.nargs)
+
+    def process_value(self, ctx, value):
+        if isinstance(value, list):  # from the command line
+            if len(value) > 1:
+                given = ", ".join(repr(v) for v in value)
+                raise ArgError(self.opts[0], f"given {len(value)} times ({given}); it takes one value: {self.hint}")
+            value = value[0]
+        return super().process_value(ctx, value)
+
+
 def fail_usage(command: str, exc: Exception) -> None:
     click.echo(f"shapenetcoco {command}: error: {exc}", err=True)
     sys.exit(EXIT_USAGE)
@@ -61,13 +83,15 @@ def main() -> None:
                    "folder itself): obj_NNNNNN.ply models in millimetres, one category named by the dataset's "
                    "folder (or --category), or one per object with --per-object.")
 @click.option("--per-object", is_flag=True, help="--bop: each object its own category, <dataset>_obj_NNNNNN.")
-@click.option("--category", help="Category of --meshes or --bop: a name of manifests/categories.json or of "
+@click.option("--category", cls=Once, hint="--meshes and --bop render one category (more: several runs, or "
+              "--bop --per-object)",
+              help="Category of --meshes or --bop: a name of manifests/categories.json or of "
               "--categories-file (its synset and COCO names), NAME=SYNSET, or any name (its folder: a "
-              "lower-case slug of it).")
-@click.option("--categories-file", type=click.Path(path_type=Path),
+              "lower-case slug of it). Once: a second --category is refused.")
+@click.option("--categories-file", cls=Once, type=click.Path(path_type=Path), hint="put every category in one file",
               help="JSON adding categories: {\"categories\": [{\"name\", \"synset\", \"aliases\", "
-                   "\"coco_names\"}]} (synset optional: a slug of the name; coco_names: photos avoided with "
-                   "--coco-annotations).")
+                   "\"coco_names\"}]} (synset optional: the table's for a name of it, else a slug of the "
+                   "name; coco_names: photos avoided with --coco-annotations).")
 @click.option("--up", type=click.Choice(UP_AXES), default=None,
               help="--meshes, --bop: the files' up axis [default: y, ShapeNet's convention; z for Blender / CAD "
                    "exports]. Each mesh is rotated into ShapeNet's frame (+Y up, front -Z) when prepared, so "
@@ -76,9 +100,12 @@ def main() -> None:
               help="--meshes, --bop: the direction the objects' fronts face in the files [default: -z with --up y "
                    "(ShapeNet v2: cars face -Z), -y with --up z (Blender's front view)]; must be perpendicular "
                    "to --up.")
-@click.option("--categories", default=GENERATE["categories"], show_default=True,
-              help="Comma-separated categories (names or synsets, also of --categories-file) for --shapenet "
-                   "and the embedded default.")
+@click.option("--categories", cls=Once, default=GENERATE["categories"], show_default=True,
+              hint="list them comma-separated, e.g. --categories cars,camera",
+              help="Comma-separated categories for --shapenet and the embedded default: names of "
+                   "manifests/categories.json (cars) or of ShapeNetCore's 55 synsets (camera, washer: "
+                   "manifests/shapenetcore_taxonomy.json, and a --shapenet root's taxonomy.json), synset ids, "
+                   "or names of --categories-file. Once: list them all in one --categories.")
 @click.option("--limit", type=int, help=f"At most N instances per category (embedded default: {GENERATE['limit']}).")
 @click.option("--variant", type=click.Choice(defaults.preset_names()), default=GENERATE["variant"], show_default=True,
               help="Preset (manifests/variants/): coco (ShapeNetCOCO) or plain (ShapeNetPlain).")
@@ -113,9 +140,11 @@ def main() -> None:
                    "panorama (needs --backgrounds panoramas).")
 @click.option("--coco-annotations", type=click.Path(path_type=Path),
               help="COCO instances_*.json: skip photos showing the rendered category.")
-@click.option("--split", "split_text", default=GENERATE["split"], show_default=True,
+@click.option("--split", "split_text", cls=Once, default=GENERATE["split"], show_default=True,
               help="train,val,test fractions, assigned by hashing the model id.")
-@click.option("--split-file", type=click.Path(path_type=Path), help="Split lists instead of hashing.")
+@click.option("--split-file", cls=Once, type=click.Path(path_type=Path), hint="put every list in one file",
+              help="Split lists instead of hashing: only the instances it lists are rendered (a warning "
+                   "counts the others, and the ids it names that were not found or that --limit cut).")
 @click.option("--workers", "workers_text", default=GENERATE["workers"], show_default=True,
               help="Blender processes in parallel: N, or auto (one per core, or per --threads cores; at most "
                    "one per instance left and per 1.5 GB of free memory; one per GPU on GPU devices).")

@@ -30,6 +30,7 @@ def test_wheel_carries_scripts_and_manifests(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     for needed in ("shapenetcoco/blender_scripts/worker.py", "shapenetcoco/blender_scripts/scene_setup.py",
                    "shapenetcoco/blender_scripts/pinning.py", "shapenetcoco/manifests/categories.json",
+                   "shapenetcoco/manifests/shapenetcore_taxonomy.json",
                    "shapenetcoco/manifests/variants/coco.json", "shapenetcoco/manifests/variants/plain.json",
                    "shapenetcoco/py.typed", "shapenetcoco/dataset/contract.py"):
         assert needed in names, f"{needed} is not in {wheel.name}"

@@ -44,12 +44,25 @@ def assign_by_hash(keys, fractions) -> dict[str, str]:
     return out
 
 
+def _same_model(key: str, mapping: dict[str, str], full_of: dict[str, list[str]]) -> list[str]:
+    """The ids already read that name the model of ``key`` another way: for a full key
+    "<synset>/<model_id>", its bare "<model_id>"; for a bare id, the full keys ending in it."""
+    if "/" in key:
+        bare = key.split("/", 1)[1]
+        return [bare] if bare in mapping else []
+    return full_of.get(key, [])
+
+
 def read_split_file(path: Path) -> dict[str, str]:
     """A split file: lines "<split> <synset>/<model_id>" or sections "[train]" then ids.
 
-    Ids may be given as "<model_id>" alone (matched in any synset) or with their synset.
+    Ids may be given as "<model_id>" alone (matched in any synset) or with their synset. A model
+    in two splits, under one id or under its bare id and its full key, is a SplitError naming
+    both lines.
     """
     mapping: dict[str, str] = {}
+    line_of: dict[str, int] = {}
+    full_of: dict[str, list[str]] = {}  # bare model id -> the full keys read with it
     current = None
     for n, raw in enumerate(Path(path).read_text().splitlines(), 1):
         line = raw.split("#", 1)[0].strip()
@@ -71,7 +84,14 @@ def read_split_file(path: Path) -> dict[str, str]:
             raise SplitError(f"{path}:{n}: id {key!r} is not a plain id")
         if key in mapping and mapping[key] != split:
             raise SplitError(f"{path}:{n}: {key} listed in both {mapping[key]} and {split}")
+        for other in _same_model(key, mapping, full_of):
+            if mapping[other] != split:
+                raise SplitError(f"{path}:{n}: {key} ({split}) is the model that line {line_of[other]} lists "
+                                 f"as {other} ({mapping[other]}); list it in one split")
         mapping[key] = split
+        line_of.setdefault(key, n)
+        if "/" in key:
+            full_of.setdefault(key.split("/", 1)[1], []).append(key)
     return mapping
 
 

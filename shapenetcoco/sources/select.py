@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..dataset import splits
-from ..errors import ArgError
+from ..errors import ArgError, UserError
 from . import catalog, meshfolder, shapenet
 from .items import MeshItem, orientation
 
@@ -51,13 +52,14 @@ class Selection:
     warnings: list[str]
 
 
-def parse_shapenet(values, cats: list[catalog.Category], extra: tuple[catalog.Category, ...] = ()
-                   ) -> list[tuple[list[catalog.Category], Path]]:
+def parse_shapenet(values, cats: list[catalog.Category], extra: tuple[catalog.Category, ...] = (),
+                   taxonomy: tuple[catalog.Synset, ...] | None = None) -> list[tuple[list[catalog.Category], Path]]:
     """``--shapenet`` values (each ``DIR`` or ``CATEGORIES=DIR``) -> [(categories, root)], in the
     order of ``cats``' first category of each root; every category of ``cats`` has exactly one root.
 
-    ``X=DIR`` is a mapping only when a name of X is a category (so a path holding '=' stays a
-    path); a plain DIR serves the categories no mapping names; at most one plain DIR.
+    ``X=DIR`` is a mapping only when a name of X is a category (of ``extra``, the table or
+    ``taxonomy``: see ``shapenet.names_of_roots``), so a path holding '=' stays a path; a plain DIR
+    serves the categories no mapping names; at most one plain DIR.
     """
     plain: list[str] = []
     root_of: dict[str, tuple[str, str]] = {}  # synset -> (root, the value that mapped it)
@@ -67,15 +69,14 @@ def parse_shapenet(values, cats: list[catalog.Category], extra: tuple[catalog.Ca
         found, unknown = [], []
         for name in names:
             try:
-                found.append(catalog.resolve_category(name, extra))
-            except ValueError:
-                unknown.append(name)
+                found.append(catalog.resolve_category(name, extra, taxonomy))
+            except ValueError as exc:
+                unknown.append(exc)
         if not found:
             plain.append(value)
             continue
         if unknown:
-            raise ArgError("--shapenet", f"unknown category {unknown[0]!r} in {value!r} (known: "
-                           f"{', '.join(sorted(catalog.categories()))}, or a synset id)")
+            raise ArgError("--shapenet", f"in {value!r}: {unknown[0]}")
         if not folder:
             raise ArgError("--shapenet", f"{value!r} names no folder after '='")
         for cat in {c.synset: c for c in found}.values():  # "cars,car=DIR" maps cars once
@@ -87,7 +88,7 @@ def parse_shapenet(values, cats: list[catalog.Category], extra: tuple[catalog.Ca
         raise ArgError("--shapenet", f"at most one plain DIR (got {plain[0]!r} and {plain[1]!r}); "
                        "map the others with CATEGORIES=DIR")
     requested = {c.synset for c in cats}
-    outside = [catalog.resolve_category(s, extra).name for s in root_of if s not in requested]
+    outside = [catalog.resolve_category(s, extra, taxonomy).name for s in root_of if s not in requested]
     if outside:
         raise ArgError("--shapenet", f"{outside[0]} is mapped but not in --categories "
                        f"({', '.join(c.name for c in cats)})")
@@ -130,8 +131,12 @@ def shapenet_source(roots: list[tuple[list[catalog.Category], Path]], cats: list
             raise ArgError("--shapenet", f"{exc}; looked for {looked}") from None
         described.append({"categories": [c.name for c in group], "root": str(root), "version": version})
         root_of.update({c.synset: root for c in group})
-    items = [portable(item, root_of[cat.synset])
-             for cat in cats for item in shapenet.list_models(root_of[cat.synset], cat, limit)]
+    items = []
+    for cat in cats:
+        found = shapenet.list_models(root_of[cat.synset], cat, limit)
+        if not found:
+            shapenet.warn_no_models(root_of[cat.synset], cat)
+        items += [portable(item, root_of[cat.synset]) for item in found]
     if len(described) == 1:  # one root: the form datasets made before several roots resume with
         return items, {"kind": "shapenet", "root": described[0]["root"], "version": described[0]["version"]}
     return items, {"kind": "shapenet", "roots": described}
@@ -274,15 +279,16 @@ def find_items(source: SourceOptions) -> tuple[list, list, dict]:
         items = tagged([portable(item, root, orient) for item in items], [cat])
         return items, [cat], {"kind": "meshes", "root": str(root), **category_source(cat),
                               "up": orient[0], "front": orient[1]}
+    taxonomy = shapenet.names_of_roots(shapenet_dir)
     try:
-        cats = [catalog.resolve_category(c, extra) for c in categories.split(",") if c.strip()]
+        cats = [catalog.resolve_category(c, extra, taxonomy) for c in categories.split(",") if c.strip()]
     except ValueError as exc:
         raise ArgError("--categories", str(exc)) from None
     cats = list({c.synset: c for c in cats}.values())  # "cars,car" is one category
     if not cats:
         raise ArgError("--categories", "no category given")
     if shapenet_dir is not None:
-        items, source = shapenet_source(parse_shapenet(shapenet_dir, cats, extra), cats, limit)
+        items, source = shapenet_source(parse_shapenet(shapenet_dir, cats, extra, taxonomy), cats, limit)
         return tagged(items, cats), cats, source
     known = catalog.procedural_names()
     for cat in cats:
@@ -352,35 +358,90 @@ def describe_background(background, given: str | None = None, coco_annotations=N
     return one(background)
 
 
-def assign_splits(items: list[MeshItem], split_text: str, split_file) -> tuple[list, dict, dict, list[str]]:
-    """(items kept, key -> split, split description, warnings) of ``--split`` or ``--split-file``."""
-    fractions = parse_fractions(split_text)
-    keys = [i.key for i in items]
-    if split_file is None:
-        return (items, splits.assign_by_hash(keys, fractions),
-                {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}, [])
+def read_split_mapping(split_file) -> tuple[dict[str, str], str]:
+    """(id -> split, sha256 of the file) of a ``--split-file`` (``dataset/splits.py``
+    :func:`read_split_file`); ArgError naming the file and what is wrong with it."""
     if not Path(split_file).is_file():
         raise ArgError("--split-file", f"{split_file} is not a file")
     try:
         mapping = splits.read_split_file(Path(split_file))
-        digest = hashlib.sha256(Path(split_file).read_bytes()).hexdigest()
+        return mapping, hashlib.sha256(Path(split_file).read_bytes()).hexdigest()
     except splits.SplitError as exc:
         raise ArgError("--split-file", str(exc)) from None
     except UnicodeDecodeError:
         raise ArgError("--split-file", f"{split_file} is not UTF-8 text") from None
     except OSError as exc:
         raise ArgError("--split-file", f"{split_file} cannot be read ({exc.strerror or exc})") from None
-    split_of = splits.assign_from_file(keys, mapping)
-    items = [i for i in items if i.key in split_of]
-    if not items:
-        raise ArgError("--split-file", "names none of the instances found")
+
+
+def ids_of(ids, keys) -> list[str]:
+    """The ids of a split file (full keys or bare model ids) that name one of ``keys``, sorted."""
     known = set(keys) | {k.split("/", 1)[1] for k in keys}
-    unknown = sorted(k for k in mapping if k not in known)
-    warnings = [f"warning: --split-file names {len(unknown)} id(s) not among the instances found "
-                f"(first: {unknown[0]}); they are ignored"] if unknown else []
+    return sorted(k for k in ids if k in known)
+
+
+def split_file_notes(items: list[MeshItem], kept: list[MeshItem], absent: list[str], cut: list[str],
+                     limit) -> list[str]:
+    """The warning lines of a ``--split-file`` that does not match the instances found one to one,
+    so nothing is left out without a word: instances it lists in no split (not rendered), ids
+    only ``--limit`` cut, ids of no instance found."""
+    notes = []
+    found = f"{len(items)} instances found" + (f" (--limit {limit})" if limit is not None else "")
+    listed = {i.key for i in kept}
+    unlisted = [i.key for i in items if i.key not in listed]
+    if unlisted:
+        notes.append(f"warning: --split-file lists {len(kept)} of the {found}; the other {len(unlisted)} are in "
+                     f"none of its splits and are not rendered (first: {unlisted[0]}); add them to the file to "
+                     "render them")
+    if cut:
+        notes.append(f"warning: --split-file names {len(cut)} id(s) that --limit {limit} cut (first: {cut[0]}); "
+                     "they are not rendered: raise --limit to render them")
+    if absent:
+        notes.append(f"warning: --split-file names {len(absent)} id(s) not among the instances found "
+                     f"(first: {absent[0]}); they are ignored")
+    return notes
+
+
+def assign_splits(items: list[MeshItem], split_text: str, split_file, *, limit=None, unlimited=None
+                  ) -> tuple[list, dict, dict, list[str]]:
+    """(items kept, key -> split, split description, warnings) of ``--split`` or ``--split-file``.
+
+    With a split file, the instances it lists are kept; the others, and the ids it names of no
+    instance, are each a warning line (:func:`split_file_notes`). ``unlimited``: with ``--limit``
+    (``limit``), a function giving every instance key without it (None when that listing fails),
+    so that an id the limit cut is said to be cut, not unknown. None kept is an ArgError."""
+    fractions = parse_fractions(split_text)
+    keys = [i.key for i in items]
+    if split_file is None:
+        return (items, splits.assign_by_hash(keys, fractions),
+                {"fractions": list(fractions), "method": "sha256 of <synset>/<model_id>"}, [])
+    mapping, digest = read_split_mapping(split_file)
+    split_of = splits.assign_from_file(keys, mapping)
+    kept = [i for i in items if i.key in split_of]
+    unknown = sorted(set(mapping) - set(ids_of(mapping, keys)))
+    every = unlimited() if unknown and unlimited is not None else None
+    cut = ids_of(unknown, every) if every else []
+    absent = [k for k in unknown if k not in set(cut)]
+    if not kept:
+        why = (f" (--limit {limit}); {len(cut)} of its ids name instances that --limit cut (first: {cut[0]}): "
+               "raise --limit" if cut else "")
+        raise ArgError("--split-file", f"names none of the {len(keys)} instances found{why}")
     desc = {"file": str(Path(split_file)),  # as given: no path of this machine
             "sha256": digest}
-    return items, split_of, desc, warnings
+    return kept, split_of, desc, split_file_notes(items, kept, absent, cut, limit)
+
+
+def unlimited_keys(source: SourceOptions):
+    """A function giving the keys of every instance of ``source`` without ``--limit`` (its
+    listing's warnings are said once, by the listing with the limit); None when it fails."""
+    def listing() -> list[str] | None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                return [i.key for i in find_items(dataclasses.replace(source, limit=None))[0]]
+            except UserError:
+                return None
+    return listing
 
 
 def select(source: SourceOptions, *, backgrounds: str, coco_annotations=None, split_text: str,
@@ -391,5 +452,7 @@ def select(source: SourceOptions, *, backgrounds: str, coco_annotations=None, sp
     parse_fractions(split_text)  # before scanning a large source tree
     items, cats, found = find_items(source)
     background = open_backgrounds(backgrounds, coco_annotations, cats)
-    items, split_of, split, warnings = assign_splits(items, split_text, split_file)
-    return Selection(items, cats, split_of, background, found, split, warnings)
+    unlimited = unlimited_keys(source) if source.limit is not None else None
+    items, split_of, split, notes = assign_splits(items, split_text, split_file, limit=source.limit,
+                                                  unlimited=unlimited)
+    return Selection(items, cats, split_of, background, found, split, notes)

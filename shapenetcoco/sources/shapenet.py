@@ -8,6 +8,13 @@ cannot be read are skipped with a warning. A ``model.obj`` (or ``model_normalize
 is a broken or looping link, a device or a FIFO is still listed (a regular file of the other
 layout is preferred), so the mesh check reports it as one failure; listing never raises for
 an entry that cannot be read.
+
+A root's own ``taxonomy.json`` (ShapeNet's list of ``{"synsetId", "name", "children",
+"numInstances"}``, at the top of ShapeNetCore v1 and v2) names its synsets:
+:func:`root_taxonomy` reads it through the bounded reader; one that cannot be used is a
+warning naming it, and the names shipped in manifests/shapenetcore_taxonomy.json serve;
+:func:`names_of_roots` puts the roots' names before the shipped ones. A category a root has no
+model of is a warning too (:func:`warn_no_models`), not an empty category without a word.
 """
 
 from __future__ import annotations
@@ -18,10 +25,11 @@ import warnings
 from pathlib import Path
 
 from ..errors import UserError
-from .catalog import Category
+from .catalog import Category, CategoryError, Synset, read_taxonomy, shapenet_taxonomy, synset_named
 from .items import MeshItem, safe_id
 
 LAYOUTS = {"v2": ("models", "model_normalized.obj"), "v1": ("model.obj",)}
+TAXONOMY_FILE = "taxonomy.json"  # a ShapeNet root's own names of its synsets
 
 
 class ShapeNetError(UserError, ValueError):
@@ -116,3 +124,51 @@ def list_models(root: Path, category: Category, limit: int | None = None) -> lis
         if limit is not None and len(items) >= limit:
             break
     return items
+
+
+def root_taxonomy(root: Path) -> tuple[Synset, ...]:
+    """The top-level synsets of ``root``'s own ``taxonomy.json``; () when it has none, and ()
+    with a warning naming the file and its fault when it cannot be used (too large, not JSON,
+    not ShapeNet's format): the root's models are still listed."""
+    path = Path(root) / TAXONOMY_FILE
+    if _mode(path, follow=False) is None:
+        return ()
+    try:
+        return read_taxonomy(path)
+    except CategoryError as exc:
+        warnings.warn(f"{exc}; its names are not used (ShapeNetCore v2's, shipped, are)")
+        return ()
+
+
+def names_of_roots(values) -> tuple[Synset, ...]:
+    """The ShapeNet synsets the names of ``--categories`` and ``CATEGORIES=`` are looked up in:
+    each ``--shapenet`` root's own ``taxonomy.json`` (a value as a folder, or the DIR after its
+    first '='), in the order given, then ShapeNetCore v2's shipped taxonomy. A name two files
+    give is the first one's."""
+    found: list[Synset] = []
+    seen: set[Path] = set()
+    for value in map(str, values or ()):
+        for folder in dict.fromkeys((value, value.partition("=")[2])):
+            try:
+                path = Path(folder).resolve() if folder and Path(folder).is_dir() else None
+            except OSError:
+                path = None
+            if path is not None and path not in seen:
+                seen.add(path)
+                found += root_taxonomy(Path(folder))
+    return (*found, *shapenet_taxonomy())
+
+
+def warn_no_models(root: Path, cat: Category) -> None:
+    """A warning for a category ``root`` has no model of (its folder missing or empty), so
+    that it is not left out without a word; a slug folder that names a ShapeNet synset says
+    which synset to give its ``--categories-file`` entry."""
+    folder = Path(root) / cat.synset
+    what = "holds no model" if _is_dir(folder) else "is missing"
+    hint = ""
+    if cat.id_kind == "slug":
+        entry = synset_named(cat.name.lower(), shapenet_taxonomy())
+        if entry is not None:
+            hint = (f"; its --categories-file entry has no synset: give it \"synset\": \"{entry.synset}\" "
+                    "for ShapeNet's folder")
+    warnings.warn(f"--shapenet: {folder} {what}: {cat.name} has no instances{hint}")
