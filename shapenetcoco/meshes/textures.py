@@ -8,8 +8,10 @@ GLTF's images) goes through one :class:`TextureStage`. A file is used only when
   the mesh's folder) and is a regular file (not a FIFO, device, folder or link loop) of at
   most :data:`MAX_TEXTURE_BYTES`;
 - its header says at most :data:`MAX_TEXTURE_PIXELS` pixels (read before anything is
-  decoded; Pillow, or this module for OpenEXR and Radiance HDR, which Pillow cannot read);
-- it decodes (PNG: chunk checksums; others: a full decode, JPEG at 1/8 scale).
+  decoded; an OpenEXR file also at most :data:`MAX_EXR_SAMPLES` over all its parts and
+  channels);
+- it decodes in full, every format alike (``meshes/images.py``: Pillow's formats by Pillow,
+  OpenEXR by the OpenEXR library in a child process, Radiance HDR scanline by scanline).
 
 Formats Blender reads (:data:`BLENDER_FORMATS`) are used byte for byte; any other format
 Pillow reads (GIF, PPM, PCX, JPEG 2000, ...) is converted to PNG (the first frame of an
@@ -17,6 +19,15 @@ animation). The copy is made first and checked afterwards, so the bytes Blender 
 the bytes that were checked. It is named ``tex_NNN.<ext>`` beside the canonical MTL
 (``meshes/canonical.py``). A texture over the budget is dropped, not downscaled: the material keeps
 its plain colour and the warning says so.
+
+Memory: the driver holds at most two decoded images per texture step, as 8-bit samples
+(:func:`tint` maps each channel through a 256-entry table, :func:`images.tint_tables`, instead
+of computing in floats); an EXR is decoded in its child process, a Radiance HDR one
+scanline at a time.
+
+Warnings: :attr:`TextureStage.warnings` holds one line per dropped texture (the manifest line
+records them all); :func:`group_warnings` folds the lines of one problem into one line for the
+terminal (``27 textures dropped, each is missing: 'a.png' (...), ... and 24 more``).
 """
 
 from __future__ import annotations
@@ -24,20 +35,22 @@ from __future__ import annotations
 import errno
 import hashlib
 import os
-import re
 import stat
-import struct
 import warnings
 from pathlib import Path
+
+from . import images
 
 MAX_TEXTURE_PIXELS = 64_000_000
 MAX_TEXTURE_BYTES = 512 << 20
 MAX_MTL_BYTES = 16 << 20
+#: An OpenEXR texture's samples over all its parts and channels (RGBA at the pixel budget)
+MAX_EXR_SAMPLES = 4 * MAX_TEXTURE_PIXELS
+#: Dropped textures of one problem that a grouped warning names as examples
+GROUP_EXAMPLES = 3
 # Pillow format -> extension of the copy; Blender reads these itself
 BLENDER_FORMATS = {"PNG": "png", "JPEG": "jpg", "MPO": "jpg", "TGA": "tga", "BMP": "bmp", "TIFF": "tif",
                    "WEBP": "webp", "OPENEXR": "exr", "HDR": "hdr"}
-_EXR_MAGIC = b"\x76\x2f\x31\x01"
-_HDR_SIZE = re.compile(rb"^([-+])([XY])\s+(\d+)\s+([-+])([XY])\s+(\d+)\s*$")
 KEEP = "the material keeps its plain colour"
 
 
@@ -106,101 +119,62 @@ def read_contained(path: str | Path, root: str | Path, limit: int) -> bytes:
     return data
 
 
-# ------------------------------------------------------------------------------------ images
-
-
-def _exr_size(path: Path) -> tuple[int, int]:
-    with open(path, "rb") as f:
-        head = f.read(1 << 20)
-    pos = 8
-    while pos < len(head):
-        end = head.index(b"\0", pos)
-        name = head[pos:end]
-        if not name:
-            break
-        tend = head.index(b"\0", end + 1)
-        kind = head[end + 1:tend]
-        (size,) = struct.unpack_from("<i", head, tend + 1)
-        value = tend + 5
-        if name == b"dataWindow" and kind == b"box2i":
-            x0, y0, x1, y1 = struct.unpack_from("<4i", head, value)
-            return x1 - x0 + 1, y1 - y0 + 1
-        pos = value + size
-    raise ValueError("no dataWindow in the OpenEXR header")
-
-
-def _hdr_size(path: Path) -> tuple[int, int]:
-    with open(path, "rb") as f:
-        head = f.read(1 << 16)
-    lines = head.split(b"\n")
-    for i, line in enumerate(lines):
-        if not line.strip() and i + 1 < len(lines):
-            m = _HDR_SIZE.match(lines[i + 1])
-            if not m:
-                break
-            sizes = {m.group(2): int(m.group(3)), m.group(5): int(m.group(6))}
-            return sizes[b"X"], sizes[b"Y"]
-    raise ValueError("no resolution line in the Radiance header")
-
-
 def inspect_image(path: Path) -> tuple[str, int, int]:
-    """(format, width, height) from the header only: Pillow's format name, or OPENEXR / HDR."""
-    from PIL import Image
-
-    with open(path, "rb") as f:
-        head = f.read(16)
-    if head.startswith(_EXR_MAGIC):
-        return ("OPENEXR", *_exr_size(path))
-    if head.startswith(b"#?RADIANCE") or head.startswith(b"#?RGBE"):
-        return ("HDR", *_hdr_size(path))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-        try:
-            with Image.open(path) as im:
-                return str(im.format), im.size[0], im.size[1]
-        except Image.DecompressionBombError as exc:
-            found = re.search(r"\((\d+) pixels\)", str(exc))
-            pixels = f"{int(found.group(1)) / 1e6:.0f} MP" if found else "too many pixels"
-            raise Rejected(f"has {pixels}, over the {MAX_TEXTURE_PIXELS // 10**6} MP budget") from None
+    """(format, width, height) from the header only: Pillow's format name, or OPENEXR / HDR
+    (:func:`images.inspect`); :class:`Rejected` where Pillow refuses it as over the budget."""
+    try:
+        return images.inspect(path, MAX_TEXTURE_PIXELS)
+    except images.OverBudget as exc:
+        raise Rejected(str(exc)) from None
 
 
-def _decode_check(path: Path, fmt: str) -> None:
-    """Raise if the image data (not only its header) is broken."""
-    from PIL import Image
+class Dropped(str):
+    """The warning line about one dropped texture (a ``str``, as recorded), with its parts:
+    ``label`` (the name as written), ``problem``, ``where`` (the material) and ``advice``, so
+    that :func:`group_warnings` can fold the lines of one problem into one."""
 
-    if fmt in ("OPENEXR", "HDR"):
-        return
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-        with Image.open(path) as im:
-            if fmt == "PNG":
-                im.verify()
-            else:
-                if fmt in ("JPEG", "MPO"):
-                    im.draft("RGB", (max(1, im.size[0] // 8), max(1, im.size[1] // 8)))
-                im.load()
+    label: str
+    problem: str
+    where: str
+    advice: str
+
+    def __new__(cls, label: str, problem: str, where: str, advice: str) -> "Dropped":
+        line = super().__new__(cls, f"texture {label!r} {problem} ({where}); dropped, {KEEP}: {advice}")
+        line.label, line.problem, line.where, line.advice = label, problem, where, advice
+        return line
+
+    def __reduce__(self):
+        return Dropped, (self.label, self.problem, self.where, self.advice)
 
 
-def _convert_to_png(src: Path, dst) -> None:
-    """Re-save the image ``src`` as PNG into ``dst`` (a path or a binary file)."""
-    from PIL import Image
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-        with Image.open(src) as im:
-            im.load()
-            if im.mode in ("P", "PA"):
-                im = im.convert("RGBA" if im.mode == "PA" or "transparency" in im.info else "RGB")
-            elif im.mode not in ("1", "L", "LA", "RGB", "RGBA", "I;16"):
-                im = im.convert("RGBA" if "A" in im.getbands() else "RGB")
-            im.save(dst, format="PNG")
+def group_warnings(lines, examples: int = GROUP_EXAMPLES) -> list[str]:
+    """``lines`` (a mesh's warnings) for the terminal: the :class:`Dropped` lines of one problem
+    and advice (27 missing textures) become one line, in the place of the first, with the count
+    and the first ``examples`` of them; every other line is kept as it is. The record (the
+    manifest line) keeps ``lines`` whole; the grouped line says so."""
+    groups: dict[tuple[str, str], list[Dropped]] = {}
+    for line in lines:
+        if isinstance(line, Dropped):
+            groups.setdefault((line.problem, line.advice), []).append(line)
+    out = []
+    for line in lines:
+        group = groups.get((line.problem, line.advice)) if isinstance(line, Dropped) else None
+        if group is None or len(group) == 1:
+            out.append(line)
+        elif group[0] is line:
+            named = ", ".join(f"{d.label!r} ({d.where})" for d in group[:examples])
+            more = f" and {len(group) - examples} more" if len(group) > examples else ""
+            out.append(f"{len(group)} textures dropped, each {line.problem}: {named}{more} (the manifest line "
+                       f"names each); the materials keep their plain colour: {line.advice}")
+    return out
 
 
 class TextureStage:
     """Checks textures and copies the good ones into ``out`` as ``tex_NNN.<ext>``.
 
-    ``warnings`` collects one line per dropped texture: which one, why, and what to do.
-    The same file (or the same embedded bytes) is checked and copied once.
+    ``warnings`` collects one line per dropped texture (a :class:`Dropped`: which one, why,
+    and what to do) and the callers' other lines; :func:`group_warnings` folds them for the
+    terminal. The same file (or the same embedded bytes) is checked and copied once.
     """
 
     def __init__(self, root: Path, out: Path):
@@ -230,7 +204,7 @@ class TextureStage:
             self.warnings.append(text)
 
     def drop(self, label: str, problem: str, where: str, advice: str) -> None:
-        self.warn(f"texture {label!r} {problem} ({where}); dropped, {KEEP}: {advice}")
+        self.warn(Dropped(label, problem, where, advice))
 
     def from_file(self, label: str, path: str | Path, where: str) -> str | None:
         """The staged name of the texture file ``path`` (``label``: its name as written)."""
@@ -284,6 +258,7 @@ class TextureStage:
 
     def _admit(self, incoming: Path, label: str, where: str) -> str | None:
         """Check the copy ``incoming``; rename it (or its PNG conversion) to its final name."""
+        fmt = None
         try:
             fmt, w, h = inspect_image(incoming)
             if w <= 0 or h <= 0:
@@ -291,15 +266,17 @@ class TextureStage:
             if w * h > MAX_TEXTURE_PIXELS:
                 raise Rejected(f"is {w}x{h} ({w * h / 1e6:.0f} MP), over the {MAX_TEXTURE_PIXELS // 10**6} MP "
                                "budget")
-            _decode_check(incoming, fmt)
-        except Rejected as exc:
+            images.decode_check(incoming, fmt, MAX_TEXTURE_PIXELS, MAX_EXR_SAMPLES)
+        except (Rejected, images.OverBudget) as exc:
             self._discard(incoming)
             self.drop(label, str(exc), where, f"downscale it to at most {MAX_TEXTURE_PIXELS // 10**6} MP")
             return None
         except Exception as exc:  # Pillow raises many types on bad files
             self._discard(incoming)
-            detail = f"{type(exc).__name__}: {exc}"[:120]
-            self.drop(label, f"is unreadable ({detail})", where, "re-save it as PNG or JPEG")
+            detail = (str(exc) if isinstance(exc, images.Undecodable) else f"{type(exc).__name__}: {exc}")[:160]
+            linear = fmt in ("OPENEXR", "HDR")
+            self.drop(label, f"is unreadable ({detail})", where,
+                      "re-save it as OpenEXR" if linear else "re-save it as PNG or JPEG")
             return None
         name = f"tex_{self._count:03d}.{BLENDER_FORMATS.get(fmt, 'png')}"
         self._count += 1
@@ -312,7 +289,7 @@ class TextureStage:
             return name
         try:
             with self._new_file(name) as dst:
-                _convert_to_png(incoming, dst)
+                images.convert_to_png(incoming, dst)
         except Exception as exc:
             self._discard(self.out / name)
             self.drop(label, f"is {fmt}, which Blender does not read, and could not be converted to PNG "
@@ -327,21 +304,22 @@ def tint(stage: TextureStage, name: str, factor) -> str | None:
     """A PNG copy of the staged texture ``name`` multiplied by the linear RGB ``factor``
     (glTF's base colour factor times texture: the texture is sRGB-encoded, the product is
     formed in linear light and encoded again; alpha kept). None where it cannot be read
-    (HDR and EXR textures are linear already and are not tinted)."""
-    import numpy as np
+    (HDR and EXR textures are linear already and are not tinted).
+
+    Memory: the decoded texture and its product, one byte a sample each (Pillow keeps RGB as
+    4 bytes a pixel): at most twice 256 MB at the 64 MP budget."""
     from PIL import Image
 
-    from ..geometry.colour import linear_to_srgb, srgb_to_linear
-
-    src = stage.out / name
     try:
-        with Image.open(src) as im:
-            im.load()
-            rgba = np.asarray(im.convert("RGBA"), dtype=np.float64) / 255.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(stage.out / name) as im:
+                im.load()
+                product = images.tinted(im, images.tint_tables(factor))
     except Exception:
         return None
-    rgba[..., :3] = linear_to_srgb(srgb_to_linear(rgba[..., :3]) * np.asarray(factor, dtype=np.float64)[:3])
     out = f"tex_{stage._count:03d}.png"
     stage._count += 1
-    Image.fromarray(np.round(np.clip(rgba, 0, 1) * 255).astype(np.uint8), "RGBA").save(stage.out / out, format="PNG")
+    with stage._new_file(out) as dst:
+        product.save(dst, format="PNG", compress_level=1)
     return out

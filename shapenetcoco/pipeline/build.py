@@ -22,6 +22,7 @@ from typing import Callable
 from . import composite, plan
 from ..dataset import contract
 from ..meshes import prepare
+from ..meshes.textures import group_warnings
 from ..dataset import manifest as mf
 from .blender import RenderError, WorkerProcess
 from .defaults import GENERATE
@@ -200,12 +201,13 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
         d.mkdir(parents=True)
     t0 = time.perf_counter()
     mesh = prepare.prepare(item, partial, source if item.procedural is not None else None)
-    job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), spec.background_for(item.category),
-                                            device=spec.device)
-    for warning in mesh.warnings:
+    background = spec.background_for(item.category)
+    job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), background, device=spec.device)
+    # printed: dropped textures of one problem in one line, a photo once per run; recorded: every line
+    for warning in group_warnings(mesh.warnings):
         warn(f"warning: {item.key}: {portable_text(warning, item)}")
     for view_meta in meta:
-        for warning in view_meta["warnings"]:
+        for warning in background.unreported(view_meta["warnings"]) if background is not None else ():
             warn(f"warning: {item.key}: {warning}")
     job_path = partial / "job.json"
     job_path.write_text(json.dumps(job, indent=1))

@@ -9,8 +9,9 @@ of the render's size (:meth:`BackgroundSource.load`).
 Sources
 -------
 ``PhotoFolder(root, coco_annotations=None, exclude_names=())``
-    Any folder (searched recursively) of ``.jpg .jpeg .png .bmp .webp`` photos,
-    e.g. a COCO ``train2017`` folder.  Optionally filtered with a COCO
+    Any folder (searched recursively; symlinked folders and photo links that
+    resolve outside it are left out, each kind said in one warning) of ``.jpg
+    .jpeg .png .bmp .webp`` photos, e.g. a COCO ``train2017`` folder.  Optionally filtered with a COCO
     ``instances_*.json`` to drop photos showing given categories.
 ``BundledPanoramas()``
     The eight CC0 equirectangular HDR panoramas shipped in the ``bpy`` wheel
@@ -43,8 +44,10 @@ Conventions
 Modules
 -------
 ``base``
-    Constants, :class:`BackgroundError`, :class:`BackgroundSource` and the
-    crop helpers.
+    Constants, :class:`BackgroundError`, :class:`BackgroundSource` (with
+    :meth:`~BackgroundSource.unreported`: a run prints a photo's warning once,
+    every view records its own, each a :class:`~.base.PhotoNote`) and the crop
+    helpers.
 ``resample``, ``projection``
     The ringing-free filter and photo resizing; pinhole views of
     equirectangular panoramas (Blender's convention).

@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 import math
 import re
+import threading
 from pathlib import Path, PurePosixPath
 from typing import Any, Mapping, Sequence
 
@@ -89,6 +90,22 @@ _FILTER_SUPPORT = 2.0
 
 class BackgroundError(UserError, ValueError):
     """A background source or image cannot be used (message names the file)."""
+
+
+class PhotoNote(str):
+    """A warning about one background image (a ``str``, as a view's ``Camera.json`` records
+    it) that knows the image: ``photo``, its path relative to the source's root, so a run can
+    say it once per image (:meth:`BackgroundSource.unreported`)."""
+
+    photo: str
+
+    def __new__(cls, text: str, photo: str) -> "PhotoNote":
+        note = super().__new__(cls, text)
+        note.photo = photo
+        return note
+
+    def __reduce__(self):
+        return PhotoNote, (str(self), self.photo)
 
 
 # ----------------------------------------------------------------------------
@@ -211,6 +228,30 @@ class BackgroundSource(abc.ABC):
         """Warnings about a spec that loads (e.g. a photo upscaled to the output); none by default."""
         return []
 
+    def unreported(self, warnings: Sequence[str]) -> list[str]:
+        """The lines of ``warnings`` (a view's, from :meth:`choose_loaded`) to print: a
+        :class:`PhotoNote` only if no earlier call of this source object saw one about its
+        image (thread-safe: one source serves a run's builds), every other line as it is. The
+        view's record keeps them all; a printed note says it is said once."""
+        state = self.__dict__
+        lock = state.setdefault("_said_lock", threading.Lock())
+        lines = []
+        with lock:
+            said = state.setdefault("_said", set())
+            for line in warnings:
+                photo = getattr(line, "photo", None)
+                if photo is None:
+                    lines.append(line)
+                elif photo not in said:
+                    said.add(photo)
+                    lines.append(f"{line} (said once per image in a run; each view's Camera.json records its own)")
+        return lines
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_said_lock", None)
+        return state
+
     def choose_loaded(
         self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20, *, intrinsics: Any = None
     ) -> tuple[dict, np.ndarray, list[str]]:
@@ -219,7 +260,8 @@ class BackgroundSource(abc.ABC):
         Draws specs with :meth:`choose` (resolved for ``width x height`` and
         ``intrinsics``, passed through) until one loads; every failure adds a
         warning string, and so does what :meth:`load_warnings` reports about
-        the one that loads.  Deterministic given ``rng``'s state.  Returns
+        the one that loads (each a :class:`PhotoNote` naming its image).  Deterministic given
+        ``rng``'s state.  Returns
         ``(spec, image, warnings)`` with ``image`` of shape ``(height, width,
         3)`` float32 linear RGB in [0, 1], equal to ``load(spec, width,
         height)``.  Raises :class:`BackgroundError` if ``max_tries`` attempts
@@ -229,12 +271,13 @@ class BackgroundSource(abc.ABC):
         problems: list[str] = []
         for _ in range(max(1, int(max_tries))):
             spec = self.choose(rng, width, height, intrinsics=intrinsics)
+            photo = str(spec.get("path", spec.get("kind")))
             try:
                 image = self.load(spec, width, height)
             except BackgroundError as exc:
-                problems.append(f"skipped background {spec.get('path', spec.get('kind'))!r}: {exc}")
+                problems.append(PhotoNote(f"skipped background {photo!r}: {exc}", photo))
                 continue
-            return spec, image, problems + list(self.load_warnings(spec, width, height))
+            return spec, image, problems + [PhotoNote(w, photo) for w in self.load_warnings(spec, width, height)]
         raise BackgroundError(
             f"no usable background from {self.kind} source {self.root} after {len(problems)} tries; "
             f"last error: {problems[-1]}"

@@ -48,20 +48,21 @@ LICENSES_FILE = "LICENSES.json"
 def _scan_photos(root: Path) -> list[str]:
     """Sorted POSIX relative paths of photos under ``root`` (recursive).
 
-    Uses ``os.scandir`` only (no file is opened).  Hidden entries (names
-    starting with ``.``, e.g. macOS ``._x.jpg`` forks) are skipped; directory
-    symlinks are followed once (loops are broken by real path).
+    Uses ``os.scandir`` only (no file is opened).  Hidden entries (names starting with ``.``,
+    e.g. macOS ``._x.jpg`` forks) are skipped.  The rule of ``--meshes``
+    (:mod:`shapenetcoco.sources.meshfolder`): a symlinked folder is not followed, and a
+    photo that is a link resolving outside ``root`` is skipped; each kind is said in one
+    warning with its count and an example (:func:`_say_skipped`).  Links inside ``root`` are
+    used.
     """
+    top = os.path.realpath(root)
     found: list[str] = []
-    seen: set[str] = set()
+    folder_links: list[str] = []
+    out_links: list[tuple[str, str]] = []
     stack: list[tuple[str, str]] = [(os.fspath(root), "")]
     while stack:
         folder, prefix = stack.pop()
         try:
-            real = os.path.realpath(folder)
-            if real in seen:
-                continue
-            seen.add(real)
             with os.scandir(folder) as it:
                 entries = list(it)
         except OSError:
@@ -71,14 +72,37 @@ def _scan_photos(root: Path) -> list[str]:
             if name.startswith("."):
                 continue
             try:
-                if e.is_dir():
+                if e.is_dir(follow_symlinks=False):
                     stack.append((e.path, prefix + name + "/"))
+                elif e.is_symlink() and e.is_dir():
+                    folder_links.append(prefix + name)
                 elif e.is_file() and os.path.splitext(name)[1].lower() in PHOTO_EXTENSIONS:
-                    found.append(prefix + name)
+                    real = os.path.realpath(e.path) if e.is_symlink() else None
+                    if real is not None and not _inside(real, top):
+                        out_links.append((prefix + name, real))
+                    else:
+                        found.append(prefix + name)
             except OSError:
                 continue
+    _say_skipped(root, sorted(folder_links), sorted(out_links))
     found.sort()
     return found
+
+
+def _inside(path: str, top: str) -> bool:
+    return path == top or path.startswith(top.rstrip(os.sep) + os.sep)
+
+
+def _say_skipped(root: Path, folder_links: list[str], out_links: list[tuple[str, str]]) -> None:
+    """One warning per kind of entry the scan of ``root`` left out: symlinked folders, and
+    photo links that resolve outside ``root`` (``(relative path, target)``)."""
+    if folder_links:
+        warnings.warn(f"background photo folder {str(root)!r}: not following {len(folder_links)} symlinked "
+                      f"folder(s) (e.g. {folder_links[0]!r}); put the photos themselves inside it")
+    if out_links:
+        rel, real = out_links[0]
+        warnings.warn(f"background photo folder {str(root)!r}: skipped {len(out_links)} photo link(s) that "
+                      f"resolve outside it (e.g. {rel!r} -> {real!r}); copy the photos into the folder")
 
 
 class PhotoFolder(BackgroundSource):
@@ -88,7 +112,10 @@ class PhotoFolder(BackgroundSource):
     ----------
     root : path
         Folder of photos (``.jpg .jpeg .png .bmp .webp``, any case; hidden
-        files skipped).  Listing uses ``os.scandir`` only, so a COCO
+        files skipped; symlinked folders not followed, photo links that
+        resolve outside the folder skipped, each kind said in one warning;
+        :meth:`load` refuses a path that resolves outside it).  Listing uses
+        ``os.scandir`` only, so a COCO
         ``train2017`` folder (118k files) lists in well under a second;
         files are opened only by :meth:`load` (and by :meth:`choose` for the
         header, when given the output size).  Paths are sorted for
@@ -124,6 +151,8 @@ class PhotoFolder(BackgroundSource):
     """
 
     kind = "photos"
+    #: Whether :meth:`load` refuses an image whose path resolves outside :attr:`root`.
+    contained = True
 
     def __init__(
         self,
@@ -275,6 +304,10 @@ class PhotoFolder(BackgroundSource):
         _check_kind(spec, self.kind)
         width, height = _check_size(width, height)
         path = _safe_relpath(spec, self.root)
+        real = os.path.realpath(path)
+        if self.contained and not _inside(real, os.path.realpath(self.root)):
+            raise BackgroundError(f"background image {path} resolves to {real}, outside the photo folder "
+                                  f"{self.root}")
 
         def crop_for_size(full_w: int, full_h: int):
             if spec.get("crop") is not None:
@@ -350,6 +383,7 @@ class SkimagePhotos(PhotoFolder):
     """
 
     kind = "skimage"
+    contained = False  # a package's data folder, used as installed (a distribution may link its files)
 
     def __init__(self, names: Sequence[str] = SKIMAGE_PHOTO_NAMES, *, root: str | os.PathLike | None = None):
         super().__init__(_find_skimage_data() if root is None else root, include=list(names))
