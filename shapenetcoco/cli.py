@@ -150,9 +150,11 @@ def main() -> None:
                    "one per instance left and per 1.5 GB of free memory; one per GPU on GPU devices).")
 @click.option("--seed", type=int, default=GENERATE["seed"], show_default=True, help="Seed of every random choice.")
 @click.option("--timeout", type=float, default=GENERATE["timeout"], show_default=True,
-              help="Seconds per instance's Blender phase (the worker is killed and restarted).")
+              help="Seconds for each phase of an instance: preparing its mesh, then rendering (the "
+                   "helper or worker is killed and restarted).")
 @click.option("--half", is_flag=True, help="Write half floats in Layers.exr (default float32).")
-@click.option("--memory-limit", type=int, help="Address-space cap per Blender worker, in MB (a mesh over it fails).")
+@click.option("--memory-limit", type=int, help="Address-space cap, in MB, of each Blender worker and mesh-preparing helper "
+                   "(a mesh over it fails).")
 @click.option("--device", type=click.Choice(DEVICES), default=GENERATE["device"], show_default=True,
               help="Cycles device (auto: OptiX, then CUDA, then the CPU).")
 @click.option("--gpus", help="GPU indices, e.g. 0,1: worker k renders on GPU gpus[k % n].")

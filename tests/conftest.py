@@ -60,27 +60,39 @@ def render_job(job: dict, folder: Path, timeout: float = 300) -> dict:
         worker.close()
 
 
-def furniture_dir() -> Path:
-    given = os.environ.get("SHAPENETCOCO_SH3D")
+def _debian_package(package: str, env: str, probe: str, folder: str | None = None) -> Path:
+    """The unpacked files of a Debian package under tests/.assets (downloaded with apt-get,
+    unpacked with dpkg -x into ``tests/.assets/<folder>``: nothing is installed), or the folder
+    ``$env`` names; the folder that holds ``probe``."""
+    given = os.environ.get(env)
     if given:
         return Path(given)
-    target = ASSETS / "sweethome3d"
-    found = list(target.rglob("Scopia.sh3f"))
+    target = ASSETS / (folder or package)
+    found = list(target.rglob(probe)) if target.is_dir() else []
     if found:
         return found[0].parent
     target.mkdir(parents=True, exist_ok=True)
-    debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
+    debs = list(ASSETS.glob(f"{package}_*.deb"))
     if not debs:
-        # downloads the .deb into tests/.assets (nothing is installed)
-        done = subprocess.run(["apt-get", "download", "sweethome3d-furniture"], cwd=ASSETS, capture_output=True,
-                              text=True)
+        done = subprocess.run(["apt-get", "download", package], cwd=ASSETS, capture_output=True, text=True)
         if done.returncode != 0:
-            pytest.fail("cannot fetch Debian's sweethome3d-furniture (the real test meshes): "
-                        f"{done.stderr.strip()[-300:]}; run apt-get update first, or set SHAPENETCOCO_SH3D "
-                        "to an unpacked copy", pytrace=False)
-        debs = list(ASSETS.glob("sweethome3d-furniture_*.deb"))
+            pytest.fail(f"cannot fetch Debian's {package} (real test data): {done.stderr.strip()[-300:]}; run "
+                        f"apt-get update first, or set {env} to an unpacked copy", pytrace=False)
+        debs = list(ASSETS.glob(f"{package}_*.deb"))
     subprocess.run(["dpkg", "-x", str(debs[0]), str(target)], check=True)
-    return next(target.rglob("Scopia.sh3f")).parent
+    return next(target.rglob(probe)).parent
+
+
+def assimp_models() -> Path:
+    """Debian's ``assimp-testmodels`` (BSD-3-Clause, the Assimp project's own test files):
+    its ``models`` folder, about a hundred OBJ, PLY, OFF, STL, glTF and GLB files, valid and
+    broken, that no one here wrote."""
+    return _debian_package("assimp-testmodels", "SHAPENETCOCO_ASSIMP_MODELS", "OFF")
+
+
+def furniture_dir() -> Path:
+    """Debian's ``sweethome3d-furniture``: the folder of its ``.sh3f`` libraries."""
+    return _debian_package("sweethome3d-furniture", "SHAPENETCOCO_SH3D", "Scopia.sh3f", folder="sweethome3d")
 
 
 def extract_model(library: str, folder: str, dest: Path) -> Path:

@@ -187,8 +187,6 @@ def test_canonical_mtl_holds_the_gltf_material(tmp_path, name):
     assert sum(line.startswith("v ") for line in obj) == len(glb.vertices)
 
 
-@pytest.mark.xfail(strict=True, reason="meshes/convert.py loses COLOR_0 beside a material: trimesh keeps it "
-                   "in visual.vertex_attributes['color'], which Scene.dump's copy of a TextureVisuals drops")
 def test_vertex_colours_beside_a_material(tmp_path):
     sphere = pbr_sphere(None, baseColorTexture=Image.new("RGB", (8, 8), (255, 128, 255)),
                         baseColorFactor=[128, 255, 255, 255])

@@ -220,6 +220,8 @@ def test_bop_sizes_are_compared_with_the_meshes(tmp_path):
     ("no_info", "{root}/models/models_info.json is missing"),
     ("bad_json", "{root}/models/models_info.json: not valid JSON (line 1"),
     ("bad_key", "{root}/models/models_info.json: key 'obj_1' is not an object id"),
+    ("digit_key", "{root}/models/models_info.json: key '\u00b2' is not an object id"),
+    ("wide_key", "{root}/models/models_info.json: key '\uff11' is not an object id"),
     ("no_diameter", "{root}/models/models_info.json: object 1 has no positive 'diameter'"),
     ("not_object", "{root}/models/models_info.json: expected an object of object ids"),
     ("no_model", "{root}/models/obj_000002.ply is missing (object 2 of {root}/models/models_info.json)"),
@@ -239,6 +241,10 @@ def test_bad_bop_tree_is_one_line_naming_the_path(tmp_path, case, needle):
         info.write_text('{"1": ')
     elif case == "bad_key":
         info.write_text('{"obj_1": {"diameter": 10}}')
+    elif case == "digit_key":  # a digit to str.isdigit, not to int()
+        info.write_text('{"\u00b2": {"diameter": 10}}')
+    elif case == "wide_key":  # a full-width 1: int() reads it, an object id is ASCII
+        info.write_text('{"\uff11": {"diameter": 10}}')
     elif case == "no_diameter":
         info.write_text('{"1": {"min_x": 0}}')
     elif case == "not_object":

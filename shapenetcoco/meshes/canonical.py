@@ -7,9 +7,11 @@ user's OBJ or MTL. Every mesh is parsed here (OBJ) or by trimesh (PLY, GLB/GLTF,
 
 - ``model.obj``: one ``mtllib model.mtl``, ``v x y z`` (shortest round-trip decimal of the
   float64 read; ``v x y z r g b`` for a mesh with vertex colours, sRGB-encoded in [0, 1],
-  which Blender's importer turns into a linear colour attribute), ``vt u v``, ``vn x y z``, then the faces in file order with ``usemtl
-  mat_NNN`` and ``s 1`` / ``s off`` where they change; ``f`` lines carry 1-based
-  ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners, polygons as read (not triangulated);
+  which Blender's importer turns into a linear colour attribute), ``vt u v``, ``vn x y z``,
+  then the faces in file order with ``usemtl mat_NNN`` and ``s 1`` / ``s off`` where they
+  change; ``f`` lines carry 1-based ``v``, ``v/vt``, ``v//vn`` or ``v/vt/vn`` corners, and
+  triangles only: polygons are split by ``meshes/triangulate.py``, the split that every
+  reader of the dataset (verify, the Chamfer check) makes too;
 - ``model.mtl``: ``newmtl mat_NNN`` per material used, only the numeric statements
   Blender reads (:data:`VALUES`) and map statements ``map_Kd tex_000.png`` with no options,
   naming texture files that ``textures.TextureStage`` checked and copied beside it.
@@ -23,10 +25,12 @@ from __future__ import annotations
 
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+from .triangulate import triangulate
 
 OBJ_NAME, MTL_NAME = "model.obj", "model.mtl"
 # canonical numeric MTL statements: number of values and Blender's fallback for a missing one
@@ -70,14 +74,57 @@ class Canon:
     colours: np.ndarray | None = None   # (n, 3) float64 vertex colours, sRGB-encoded in [0, 1], or None
 
     def triangles(self) -> np.ndarray:
-        """(T, 3) vertex indices of the fan triangulation of every face."""
-        sizes = self.sizes.astype(np.int64)
-        starts = np.cumsum(sizes) - sizes
-        count = sizes - 2
-        face = np.repeat(np.arange(len(sizes)), count)
-        j = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
-        first = starts[face]
-        return np.stack([self.v[first], self.v[first + j + 1], self.v[first + j + 2]], axis=1)
+        """(T, 3) vertex indices of the triangles every reader uses (``meshes/triangulate.py``)."""
+        corners, _ = triangulate(self.vertices, self.sizes, self.v)
+        return self.v[corners]
+
+    def triangulated(self) -> Canon:
+        """This mesh with every polygon split into the triangles of :meth:`triangles`, each
+        corner keeping its texture coordinate and normal, each triangle its face's material
+        and smoothing."""
+        if not len(self.sizes) or (self.sizes == 3).all():
+            return self
+        corners, face = triangulate(self.vertices, self.sizes, self.v)
+        flat = corners.ravel()
+        return replace(self, sizes=np.full(len(corners), 3, np.int64), v=self.v[flat],
+                       vt=None if self.vt is None else self.vt[flat],
+                       vn=None if self.vn is None else self.vn[flat],
+                       material=None if self.material is None else self.material[face],
+                       smooth=None if self.smooth is None else self.smooth[face])
+
+
+#: The most materials a canonical mesh keeps: Blender's import and the peel's per-material node
+#: trees grow faster than linearly with their number (docs/failures.md, "Materials").
+MAX_MATERIALS = 256
+
+
+def _material_key(m: CanonMaterial) -> tuple:
+    return tuple(sorted(m.values.items())), tuple(sorted(m.maps.items()))
+
+
+def merge_materials(canon: Canon, cap: int = MAX_MATERIALS) -> list[str]:
+    """Merge materials that render the same (equal values and maps, an undefined one being
+    the empty default), then keep at most ``cap``: the most used by faces; faces of the rest
+    get the default material. Changes ``canon`` in place; returns the notes to record."""
+    if canon.material is None or not canon.materials:
+        return []
+    keys: dict[tuple, int] = {}
+    first = np.array([keys.setdefault(_material_key(m), len(keys)) for m in canon.materials], dtype=np.int64)
+    kept = [canon.materials[i] for i in np.unique(first, return_index=True)[1]]
+    material = np.where(canon.material >= 0, first[np.maximum(canon.material, 0)], -1)
+    notes = []
+    if len(kept) > cap:
+        used = np.bincount(material[material >= 0], minlength=len(kept))
+        order = np.argsort(-used, kind="stable")[:cap - 1]          # one slot left for the default
+        remap = np.full(len(kept), cap - 1, np.int64)
+        remap[np.sort(order)] = np.arange(cap - 1)
+        notes.append(f"{len(kept)} distinct materials, over the cap of {cap}: the {len(kept) - cap + 1} "
+                     f"used by the fewest faces ({int(used[remap == cap - 1].sum())} faces) render in the "
+                     "default grey")
+        kept = [kept[i] for i in np.sort(order)] + [CanonMaterial()]
+        material = np.where(material >= 0, remap[np.maximum(material, 0)], -1)
+    canon.materials, canon.material = kept, material
+    return notes
 
 
 # ------------------------------------------------------------------------------------ parsing
@@ -91,13 +138,42 @@ class ParsedObj:
     skipped_faces: int = 0
     first_skipped: int = 0        # line number of the first face that could not be read
 
+    @property
+    def notes(self) -> list[str]:
+        """Warnings about what was read differently from the file's text."""
+        if not self.skipped_faces:
+            return []
+        return [f"{self.skipped_faces} face line(s) could not be read and were skipped (the first on "
+                f"line {self.first_skipped}: an index that is no integer)"]
 
-def _vector(parts: list[bytes], n: int, line: int, what: str) -> list[float]:
+
+def _shown(words: list[bytes]) -> str:
+    return b" ".join(words)[:60].decode("utf-8", "backslashreplace")
+
+
+def _vector(parts: list[bytes], n: int, line: int, what: str, least: int | None = None) -> list[float]:
+    """The first ``n`` numbers after a statement's keyword; ObjParseError where fewer than
+    ``least`` (default ``n``) are given or one is no number. Missing optional ones are 0."""
+    given = parts[1:n + 1]
+    if len(given) < (n if least is None else least):
+        raise ObjParseError(f"line {line}: {what} {_shown(parts[1:])!r} has {len(given)} "
+                            f"number(s), not {n}: the file is cut or not an OBJ")
     try:
-        values = [float(t) for t in parts[1:n + 1]]
+        values = [float(t) for t in given]
     except ValueError:
-        raise ObjParseError(f"line {line}: {what} {b' '.join(parts[1:])[:60]!r} is not numbers") from None
+        raise ObjParseError(f"line {line}: {what} {_shown(parts[1:])!r} is not numbers") from None
     return values + [0.0] * (n - len(values))
+
+
+def _text(data: bytes) -> bytes:
+    """The OBJ's bytes in an ASCII-compatible encoding: UTF-16 with a byte-order mark is
+    decoded (some exporters write it); anything else is read as it is."""
+    if data[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        try:
+            return data.decode("utf-16").encode("utf-8")
+        except UnicodeDecodeError:
+            raise ObjParseError("the file starts as UTF-16 but does not decode as UTF-16") from None
+    return data[3:] if data[:3] == b"\xef\xbb\xbf" else data
 
 
 def parse_obj(data: bytes) -> ParsedObj:
@@ -108,8 +184,10 @@ def parse_obj(data: bytes) -> ParsedObj:
     is no index is skipped and counted; a face naming a vertex that does not exist raises
     (a truncated file); a texture coordinate or normal index that does not exist removes
     texture coordinates (normals) from that face. Points, lines, curves, groups and objects
-    are ignored (the worker imports one object).
+    are ignored (the worker imports one object). A ``v`` or ``vn`` line with fewer than three
+    numbers raises (a ``vt`` needs one).
     """
+    data = _text(data)
     if b"\\\n" in data or b"\\\r\n" in data:
         data = data.replace(b"\\\r\n", b"   ").replace(b"\\\n", b"  ")
     lines = data.split(b"\n")
@@ -239,7 +317,7 @@ def _parse_lines(lines: list[bytes]) -> ParsedObj:
                 except ValueError:
                     pass
         elif key == b"vt":
-            vts.append(_vector(parts, 2, number, "texture coordinate"))
+            vts.append(_vector(parts, 2, number, "texture coordinate", least=1))
         elif key == b"vn":
             vns.append(_vector(parts, 3, number, "normal"))
         elif key == b"f":
@@ -337,8 +415,9 @@ def _number(value: float) -> str:
 
 
 def write(canon: Canon, out: Path) -> Path:
-    """Write ``out/model.obj`` and ``out/model.mtl``; returns the OBJ's path."""
+    """Write ``out/model.obj`` and ``out/model.mtl`` (the mesh triangulated); returns the OBJ's path."""
     out.mkdir(parents=True, exist_ok=True)
+    canon = canon.triangulated()
     nf = len(canon.sizes)
     material = canon.material if canon.material is not None else np.full(nf, -1, np.int64)
     materials = list(canon.materials)

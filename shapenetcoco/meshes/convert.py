@@ -1,4 +1,8 @@
-"""PLY, GLB/GLTF, OFF and STL read with trimesh into a canonical mesh (``canonical.Canon``).
+"""PLY, GLB/GLTF, OFF and STL read into a canonical mesh (``canonical.Canon``): OFF by
+``meshes/headers.py``, the others with trimesh after their headers are checked (a PLY's
+counts, ``headers.check_ply``; a glTF's version, required extensions, material indices and
+buffer, view and accessor ranges, ``_Gltf._check``), so that a file contradicting itself is
+refused with what it declares and what it holds. trimesh's log lines become notes.
 
 trimesh reads the geometry (``process=False``: vertices and faces as stored; a scene's
 node transforms applied), texture coordinates and the normals a file stores. It never
@@ -21,7 +25,8 @@ like an MTL's:
   ``map_Kd`` of one material; Ka/Kd/Ks 0.4 and Ns 1, as trimesh's OBJ export writes it.
 - Vertex colours are carried (``Canon.colours``, sRGB-encoded as an OBJ's ``v x y z r g
   b``): PLY and OFF colours as stored (8-bit values that viewers show as sRGB), glTF's
-  ``COLOR_0`` converted from linear, as the glTF spec defines it. The worker multiplies
+  ``COLOR_0`` converted from linear, as the glTF spec defines it. A PLY's colours are read
+  from its body (``headers.ply_colours``: out of range clipped, NaN white, each a note). The worker multiplies
   them with the material's base colour (and texture), as glTF does. A part without
   colours in a mesh with some is white. Face colours are not carried.
 """
@@ -31,6 +36,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import logging
 import os
 import struct
 from pathlib import Path
@@ -40,11 +46,17 @@ import numpy as np
 import trimesh
 from trimesh.resolvers import Resolver
 
+from ..dataset.jsonfile import parse_json
 from ..geometry.colour import linear_to_srgb
 from .canonical import Canon, CanonMaterial
+from .headers import MeshFormatError, check_ply, declared, ply_colours, read_off
 from .textures import Rejected, TextureStage, read_contained, tint
 
 MAX_MESH_BYTES = 2 << 30
+_GLTF1 = "it is glTF 1.0; only glTF 2.0 is read: convert it (e.g. with gltf-pipeline or Blender)"
+_GEOMETRY_EXTENSIONS = {"KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_mesh_quantization"}
+_COMPONENT = {5120: 1, 5121: 1, 5122: 2, 5123: 2, 5125: 4, 5126: 4}  # accessor componentType -> bytes
+_TYPE = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TAG = "__shapenetcoco_material_"
 _GLB_MAGIC, _JSON_CHUNK = 0x46546C67, 0x4E4F534A
 _SIMPLE = {"Ka": (0.4, 0.4, 0.4), "Ks": (0.4, 0.4, 0.4)}
@@ -91,19 +103,70 @@ class _Gltf:
         self.bin = b""
         self.rest = b""
         if suffix == ".glb":
-            magic, _, _, length, kind = struct.unpack_from("<5I", data, 0)
+            if len(data) < 20:
+                raise MeshFormatError("not a GLB file (shorter than its 20-byte header)")
+            magic, version, _, length, kind = struct.unpack_from("<5I", data, 0)
+            if magic == _GLB_MAGIC and version == 1:
+                raise MeshFormatError(_GLTF1)
             if magic != _GLB_MAGIC or kind != _JSON_CHUNK:
-                raise ValueError("not a GLB file (bad header)")
-            self.header = json.loads(data[20:20 + length])
+                raise MeshFormatError("not a GLB file (bad header)")
+            self.header = parse_json(data[20:20 + length], "the GLB's JSON chunk", MeshFormatError, expect=dict)
             self.rest = data[20 + length:]
             if len(self.rest) >= 8:
                 size = struct.unpack_from("<I", self.rest, 0)[0]
                 self.bin = self.rest[8:8 + size]
         else:
-            self.header = json.loads(data)
-        if not isinstance(self.header, dict):
-            raise ValueError("the glTF JSON is not an object")
+            self.header = parse_json(data, "the glTF file", MeshFormatError, expect=dict)
         self._buffers: dict[int, bytes] = {}
+        try:
+            self._check()
+        except (AttributeError, LookupError, TypeError, ValueError) as exc:
+            if isinstance(exc, MeshFormatError):
+                raise
+            raise MeshFormatError(f"its glTF JSON does not follow the glTF 2.0 schema ({type(exc).__name__}: "
+                                  f"{exc})") from None
+
+    def _check(self) -> None:
+        """Refuse what trimesh would misread or fail on without saying why: glTF 1, geometry
+        in an extension that is not read, a material index or a data range that does not exist."""
+        version = str((self.header.get("asset") or {}).get("version", "2.0"))
+        if not version.startswith("2"):
+            raise MeshFormatError(_GLTF1)
+        required = [str(x) for x in self.header.get("extensionsRequired", []) or []]
+        unread = [x for x in required if x in _GEOMETRY_EXTENSIONS]
+        if unread:
+            raise MeshFormatError(f"its geometry is stored with {', '.join(unread)}, which is not read: "
+                                  "decompress it first (e.g. gltf-transform copy --no-draco)")
+        materials = len(self._list("materials"))
+        for m, mesh in enumerate(self._list("meshes")):
+            for p, primitive in enumerate(mesh.get("primitives", [])):
+                index = primitive.get("material")
+                if index is not None and not (isinstance(index, int) and 0 <= index < materials):
+                    raise MeshFormatError(f"primitive {p} of mesh {m} names material {index!r}, but the file "
+                                          f"has {materials} material(s)")
+        for i, entry in enumerate(self._list("buffers")):
+            declared, held = int(entry.get("byteLength", 0)), len(self.buffer(i))
+            if held < declared:
+                raise MeshFormatError(f"buffer {i} holds {held} bytes but declares {declared} (a cut file or "
+                                      "a short data: URI)")
+        views = self._list("bufferViews")
+        for i, view in enumerate(views):
+            buffer = int(view.get("buffer", 0))
+            end = int(view.get("byteOffset", 0)) + int(view["byteLength"])
+            if end > len(self.buffer(buffer)):
+                raise MeshFormatError(f"bufferView {i} reaches byte {end} of buffer {buffer}, which holds "
+                                      f"{len(self.buffer(buffer))}")
+        for i, accessor in enumerate(self._list("accessors")):
+            if "bufferView" not in accessor:
+                continue
+            view = views[int(accessor["bufferView"])]
+            item = _COMPONENT.get(int(accessor["componentType"]), 4) * _TYPE.get(str(accessor["type"]), 1)
+            count = int(accessor["count"])
+            stride = int(view.get("byteStride", 0)) or item
+            end = int(accessor.get("byteOffset", 0)) + (count - 1) * stride + item if count else 0
+            if end > int(view["byteLength"]):
+                raise MeshFormatError(f"accessor {i} ({count} x {accessor['type']}) reaches byte {end} of "
+                                      f"bufferView {accessor['bufferView']}, which holds {view['byteLength']}")
 
     def _list(self, key: str) -> list:
         value = self.header.get(key, [])
@@ -118,7 +181,12 @@ class _Gltf:
 
     def uri_bytes(self, uri: str) -> bytes:
         if uri.startswith("data:"):
-            return base64.b64decode(uri.split("base64,", 1)[1]) if "base64," in uri else b""
+            if "base64," not in uri:
+                raise MeshFormatError(f"a data: URI ({uri[:40]!r}) is not base64")
+            try:
+                return base64.b64decode(uri.split("base64,", 1)[1], validate=False)
+            except ValueError:
+                raise MeshFormatError(f"a data: URI ({uri[:40]!r}) is not valid base64") from None
         return self.resolver.get(uri)
 
     def image(self, index: int) -> tuple[str, bytes]:
@@ -223,28 +291,98 @@ def _vertex_colours(g, linear: bool) -> np.ndarray | None:
     return linear_to_srgb(values).astype(np.float64) if linear else values
 
 
-def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
-    """The canonical mesh of a PLY, GLB/GLTF, OFF or STL file whose bytes are ``data``."""
+class _Collect(logging.Handler):
+    """trimesh's log records while one file loads (they would print to stderr unasked)."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = record.getMessage().strip()
+        if text and text not in self.lines and "unable to convert colors" not in text:
+            self.lines.append(text)
+
+
+def _placed(loaded) -> list[tuple[trimesh.Trimesh, trimesh.Trimesh]]:
+    """(placed, source) per mesh instance of a loaded file: ``placed`` a copy moved by its scene
+    node's transform (as ``Scene.dump`` makes it), ``source`` the geometry as loaded, which
+    still holds its vertex attributes (a copy of a textured part drops glTF's ``COLOR_0``)."""
+    if not isinstance(loaded, trimesh.Scene):
+        return [(loaded, loaded)] if isinstance(loaded, trimesh.Trimesh) else []
+    out = []
+    for node in loaded.graph.nodes_geometry:
+        transform, name = loaded.graph[node]
+        source = loaded.geometry.get(name)
+        if isinstance(source, trimesh.Trimesh):
+            placed = source.copy()
+            placed.apply_transform(transform)
+            out.append((placed, source))
+    return out
+
+
+def _trimesh_load(data: bytes, suffix: str, resolver: SafeResolver, options: dict):
+    """trimesh.load of ``data`` with its log records kept as notes instead of printed."""
+    log = logging.getLogger("trimesh")
+    handler, propagate = _Collect(), log.propagate
+    log.addHandler(handler)
+    log.propagate = False
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], resolver=resolver, process=False, **options)
+    finally:
+        log.removeHandler(handler)
+        log.propagate = propagate
+    return loaded, [f"the mesh reader says: {line}" for line in handler.lines[:5]]
+
+
+def _off_canon(data: bytes) -> tuple[Canon, list[str]]:
+    off = read_off(data)
+    canon = Canon(off.vertices, off.sizes, off.v)
+    canon.colours = off.colours
+    return canon, off.notes
+
+
+def load(path: Path, data: bytes, stage: TextureStage | None, *, root: Path | str | None = None
+         ) -> tuple[Canon, list[str]]:
+    """The canonical mesh of a PLY, GLB/GLTF, OFF or STL file whose bytes are ``data``, and
+    notes on what was repaired or ignored. With ``stage`` None the geometry alone is read (no
+    material or texture: verify's use); ``root`` bounds the files a glTF may name (default:
+    the stage's root, else the mesh's folder). MeshFormatError where the file contradicts
+    its header (``meshes/headers.py``)."""
     suffix = path.suffix.lower()
-    resolver = SafeResolver(path.parent, stage.root)
+    if suffix == ".off":
+        return _off_canon(data)
+    root = str(stage.root if stage is not None else os.path.realpath(root or path.parent))
+    resolver = SafeResolver(path.parent, root)
     materials: list[CanonMaterial] = []
     options = {}
+    notes: list[str] = []
+    colours = None
     if suffix in (".glb", ".gltf"):
         gltf = _Gltf(data, suffix, resolver)
-        materials = _gltf_materials(gltf, path, stage)
+        materials = _gltf_materials(gltf, path, stage) if stage is not None else []
         data = gltf.stripped(suffix)
     elif suffix == ".ply":
-        texture = _ply_texture(data, path, stage)
+        header, notes = check_ply(data)
+        colours, colour_notes = ply_colours(header, data)
+        notes += colour_notes
+        texture = _ply_texture(data, path, stage) if stage is not None else None
         if texture:
             materials = [CanonMaterial(values=dict(_SIMPLE, Kd=(0.4, 0.4, 0.4), Ns=(1.0,)),
                                        maps={"map_Kd": texture})]
         options["skip_materials"] = True
-    loaded = trimesh.load(io.BytesIO(data), file_type=suffix[1:], resolver=resolver, process=False, **options)
-    geometries = loaded.dump(concatenate=False) if isinstance(loaded, trimesh.Scene) else [loaded]
-    parts = [g for g in geometries if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-    vertices, faces, uvs, normals, face_uv, face_vn, face_mat, colours = [], [], [], [], [], [], [], []
+    try:
+        loaded, said = _trimesh_load(data, suffix, resolver, options)
+    except ValueError as exc:
+        if suffix == ".ply" and "unexpected length" in str(exc):
+            raise MeshFormatError(f"the header declares {declared(header)}, but the body's length does not "
+                                  "match them: it is cut, or its counts are wrong") from None
+        raise
+    notes += said
+    parts = [(g, source) for g, source in _placed(loaded) if len(g.faces)]
+    vertices, faces, uvs, normals, face_uv, face_vn, face_mat, part_colours = [], [], [], [], [], [], [], []
     nv = nt = nn = 0
-    for g in parts:
+    for g, source in parts:
         v = np.asarray(g.vertices, dtype=np.float64)
         f = np.asarray(g.faces, dtype=np.int64)
         uv = getattr(g.visual, "uv", None)
@@ -257,7 +395,7 @@ def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
         if suffix == ".ply" and materials:
             index = 0
         vertices.append(v)
-        colours.append(_vertex_colours(g, linear=suffix in (".glb", ".gltf")))
+        part_colours.append(_vertex_colours(source, linear=suffix in (".glb", ".gltf")))
         faces.append(f + nv)
         face_uv.append(f + nt if has_uv else np.full(f.shape, -1, np.int64))
         face_vn.append(f + nn if has_vn else np.full(f.shape, -1, np.int64))
@@ -270,17 +408,20 @@ def load(path: Path, data: bytes, stage: TextureStage) -> Canon:
             nn += len(v)
         nv += len(v)
     if not parts:
-        return Canon(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        return Canon(np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)), notes
     tri = np.concatenate(faces)
     canon = Canon(np.concatenate(vertices), np.full(len(tri), 3, np.int64), tri.ravel(),
                   uvs=np.concatenate(uvs) if uvs else np.zeros((0, 2)),
                   normals=np.concatenate(normals) if normals else np.zeros((0, 3)))
     canon.vt = np.concatenate(face_uv).ravel() if uvs else None
     canon.vn = np.concatenate(face_vn).ravel() if normals else None
-    if any(c is not None for c in colours):
-        canon.colours = np.concatenate([np.ones((len(v), 3)) if c is None else c for v, c in zip(vertices, colours)])
+    if colours is not None and len(colours) == len(canon.vertices):  # a PLY's, read from its body
+        canon.colours = colours
+    elif any(c is not None for c in part_colours):
+        canon.colours = np.concatenate([np.ones((len(v), 3)) if c is None else c
+                                        for v, c in zip(vertices, part_colours)])
     mats = np.concatenate(face_mat)
     if (mats >= 0).any():
         canon.material = mats
         canon.materials = materials
-    return canon
+    return canon, notes

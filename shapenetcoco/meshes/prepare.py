@@ -29,7 +29,7 @@ import numpy as np
 
 from ..errors import UserError
 from . import convert, mtl, canonical
-from ..sources.items import MeshItem
+from ..sources.items import MeshItem, shown_path, utf8_name
 from .textures import Rejected, TextureStage, describe_mode
 
 
@@ -108,16 +108,23 @@ def read_mesh_file(path: Path) -> bytes:
     with os.fdopen(fd, "rb") as f:
         if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
             raise MeshError(f"mesh {path} is not a regular file, not a mesh")
-        data = f.read(limit + 1)
+        # read what the file holds (plus one byte, to see it grow), not a buffer of the whole limit
+        data = f.read(min(st.st_size, limit) + 1)
     if len(data) > limit:
         raise MeshError(f"mesh {path} is over the {limit >> 20} MiB limit for one file")
+    if len(data) > st.st_size:
+        raise MeshError(f"mesh {path} grew while it was read; run again once it is written")
     return data
 
 
-def read_canon(path: Path, root: Path, out: Path) -> tuple[canonical.Canon, list[str]]:
-    """Parse the mesh file ``path`` into a Canon whose textures are staged into ``out``."""
+def read_canon(path: Path, root: Path, out: Path | None) -> tuple[canonical.Canon, list[str]]:
+    """Parse the mesh file ``path`` into a triangulated Canon whose textures are staged into
+    ``out``, and the warnings and notes on what was dropped or repaired; with ``out`` None,
+    the geometry alone (no material, MTL or texture is read), exactly as generate reads it:
+    the reader of :func:`read_geometry`."""
     data = read_mesh_file(path)
-    stage = TextureStage(root, out)
+    stage = TextureStage(root, out) if out is not None else None
+    notes: list[str] = []
     if path.suffix.lower() == ".obj":
         try:
             parsed = canonical.parse_obj(data)
@@ -126,21 +133,34 @@ def read_canon(path: Path, root: Path, out: Path) -> tuple[canonical.Canon, list
                 raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from None
             raise MeshError(f"cannot read mesh {path}: {exc}") from None
         canon = parsed.canon
-        if parsed.material_names:
+        if parsed.material_names and stage is not None:
             canon.materials = mtl.obj_materials(path, parsed, stage)
-        if parsed.skipped_faces:
-            stage.warn(f"{parsed.skipped_faces} face line(s) could not be read and were skipped (the first on "
-                       f"line {parsed.first_skipped})")
+        notes += parsed.notes
     else:
         try:
-            canon = convert.load(path, data, stage)
-        except Rejected as exc:
+            canon, notes = convert.load(path, data, stage, root=root)
+        except (Rejected, convert.MeshFormatError) as exc:
             raise MeshError(f"cannot read mesh {path}: {exc}") from None
         except IndexError as exc:
             raise MeshError(f"mesh {path} has faces that name missing vertices (truncated file?)") from exc
         except Exception as exc:  # trimesh raises many types on bad files
-            raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {exc}") from exc
-    return canon, stage.warnings
+            text = str(exc).strip() or "the file's data does not match its header"
+            raise MeshError(f"cannot read mesh {path}: {type(exc).__name__}: {text}") from exc
+    if stage is not None:
+        notes += canonical.merge_materials(canon)
+    # split here, in the file's own axes, once: generate, verify and every reader get these triangles
+    return canon.triangulated(), [*(stage.warnings if stage is not None else []), *notes]
+
+
+def read_geometry(path: Path, axes: tuple[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float64, triangles (T, 3) int64) of the mesh file ``path`` as generate
+    renders it: the same parser, the same checks (:func:`check`, MeshError), the same
+    triangles, rotated from the file's ``axes`` (up, front; None: ShapeNet's) into ShapeNet's frame."""
+    canon, _ = read_canon(path, path.parent, None)
+    if axes is not None and tuple(axes) != SHAPENET_FRAME:
+        canon.vertices = to_shapenet_frame(canon.vertices, *axes)
+    tri, _, _ = check(canon, path)
+    return canon.vertices, tri
 
 
 def check(canon: canonical.Canon, path: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -199,6 +219,9 @@ def prepare(item: MeshItem, work: Path, source_dir: Path | None) -> PreparedMesh
         centre, diagonal = nocs_transform(model.vertices, model.faces)
         return PreparedMesh(obj, centre, diagonal, len(model.faces), len(model.vertices), ())
     path = Path(item.path)
+    if not utf8_name(str(path)):
+        raise MeshError(f"mesh {shown_path(str(path))} has a file name that is not UTF-8: rename it (the "
+                        "dataset's records name every mesh in UTF-8)")
     out = fresh_mesh_folder(work / "mesh")
     canon, warnings = read_canon(path, Path(item.asset_root or path.parent), out)
     file_vertices = canon.vertices  # in the file's own axes (to_shapenet_frame makes a new array)

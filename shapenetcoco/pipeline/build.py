@@ -25,9 +25,10 @@ from ..meshes import prepare
 from ..meshes.textures import group_warnings
 from ..dataset import manifest as mf
 from .blender import RenderError, WorkerProcess
+from .limits import prepare_within
 from .defaults import GENERATE
 from .settings import RenderSettings
-from ..sources.items import MeshItem
+from ..sources.items import MeshItem, shown_path
 
 
 class RemoteError(RuntimeError):
@@ -167,15 +168,18 @@ def mesh_source(item: MeshItem) -> str | dict:
     ``{"procedural": [category, index, seed]}``. ``root`` is the folder as given on the command
     line and ``path`` the mesh file below it (POSIX), so no record names this machine's
     folders; ``up``/``front`` are the file's axes, rotated into ShapeNet's frame when prepared.
-    An item without ``given`` (made by hand) records its absolute path, as datasets before did."""
+    An item without ``given`` (made by hand) records its absolute path, as datasets before did.
+    A byte of a path that is not UTF-8 is written ``\\xNN`` (such a mesh is refused, but its
+    failure line is still valid JSON)."""
     if item.procedural is not None:
         return {"procedural": list(item.procedural)}
     if item.given is None:
-        path = os.path.realpath(item.path)
+        path = shown_path(os.path.realpath(item.path))
         if item.root is None:
             return path
-        return {"kind": "shapenet", "path": path, "root": os.path.realpath(item.root), "version": item.version}
-    root, rel = item.given
+        return {"kind": "shapenet", "path": path, "root": shown_path(os.path.realpath(item.root)),
+                "version": item.version}
+    root, rel = shown_path(item.given[0]), shown_path(item.given[1])
     if item.root is not None:
         return {"kind": "shapenet", "root": root, "path": rel, "version": item.version}
     record = {"kind": "meshes", "root": root, "path": rel}
@@ -200,7 +204,8 @@ def build_instance(spec: BuildSpec, item: MeshItem, worker: WorkerProcess,
     for d in (raw, inst):
         d.mkdir(parents=True)
     t0 = time.perf_counter()
-    mesh = prepare.prepare(item, partial, source if item.procedural is not None else None)
+    mesh = prepare_within(item, partial, source if item.procedural is not None else None,
+                          timeout=float(spec.timeout), memory_mb=worker.memory_limit_mb)
     background = spec.background_for(item.category)
     job, meta, backgrounds = plan.build_job(item, mesh, render, str(raw), background, device=spec.device)
     # printed: dropped textures of one problem in one line, a photo once per run; recorded: every line

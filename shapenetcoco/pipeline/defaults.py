@@ -29,7 +29,7 @@ GENERATE = {
     "split": "0.8,0.1,0.1",                  # --split: train, val, test fractions by hash
     "workers": "auto",                       # --workers
     "seed": 0,                               # --seed of every random choice
-    "timeout": 900.0,                        # --timeout, seconds per instance's Blender phase
+    "timeout": 900.0,                        # --timeout, seconds per phase of an instance
     "device": JOB_DEFAULTS["render.device"],  # --device
     "engine": JOB_DEFAULTS["render.engine"],  # --engine of the RGB images
     "executor": "local",                     # --executor

@@ -121,8 +121,8 @@ class RunSettings:
     workers: int = 1                  # Blender processes (local) or actors (Ray; 0: one per cluster CPU)
     threads: int = 1                  # Cycles threads per worker
     pin: bool = True                  # pin local workers to cores of their own when they fit
-    timeout: float = GENERATE["timeout"]  # seconds per instance's Blender phase
-    memory_limit_mb: int | None = None  # address-space cap per worker
+    timeout: float = GENERATE["timeout"]  # seconds per phase of an instance (mesh preparation, render)
+    memory_limit_mb: int | None = None  # address-space cap per worker and mesh helper
     device: str = GENERATE["device"]  # cpu | cuda | optix | auto
     gpus: tuple = ()                  # GPU names/indices, one per local worker in turn
     executor: str = GENERATE["executor"]  # local | ray

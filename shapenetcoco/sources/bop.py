@@ -84,7 +84,7 @@ def read_info(path: Path) -> dict[int, dict]:
         raise BopError(f"{path}: expected an object of object ids, e.g. {{\"1\": {{\"diameter\": 172.1, ...}}}}")
     info: dict[int, dict] = {}
     for key, entry in data.items():
-        if not (isinstance(key, str) and key.isdigit() and int(key) > 0):
+        if not (isinstance(key, str) and key.isascii() and key.isdigit() and int(key) > 0):
             raise BopError(f"{path}: key {key!r} is not an object id (a positive integer)")
         if not isinstance(entry, dict):
             raise BopError(f"{path}: object {key} is not an object")

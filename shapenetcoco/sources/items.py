@@ -42,6 +42,21 @@ def orientation(up: str | None, front: str | None, meshes: bool) -> tuple[str, s
     return up, front
 
 
+def utf8_name(path: str) -> bool:
+    """True when ``path`` (a str from the file system) spells valid UTF-8 (no byte that Python
+    kept as a lone surrogate: records and strict JSON readers need UTF-8)."""
+    try:
+        path.encode("utf-8")
+        return True
+    except UnicodeEncodeError:
+        return False
+
+
+def shown_path(path: str) -> str:
+    """``path`` with each byte that is not UTF-8 written as ``\\xNN``: printable, valid JSON text."""
+    return path.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
 def safe_id(text: str) -> str:
     """A model id usable as one folder name: ASCII letters, digits, ``.``, ``_``, ``-`` (runs of
     anything else become one ``_``), no leading or trailing dot or ``_``, at most 120 characters.

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..dataset import contract
 from ..geometry import projection
-from ..meshes.prepare import SHAPENET_FRAME, to_shapenet_frame
+from ..meshes.prepare import SHAPENET_FRAME, MeshError, read_geometry
 
 # The shaded RGB render's pixel filter (blender_scripts/scene_setup.py, set_shading_quality:
 # ``pixel_filter_type = "BLACKMAN_HARRIS"``, ``filter_width = 1.5``; EEVEE's default film filter
@@ -125,9 +125,10 @@ def source_axes(record: dict) -> tuple[str, str]:
 
 
 class InstanceMesh:
-    """An instance's mesh, found and loaded on first use, then kept for its other checks; a
-    ``--meshes``/``--bop`` source with other axes is rotated into ShapeNet's frame, as it
-    was rendered.
+    """An instance's mesh, found and loaded on first use, then kept for its other checks; read
+    by generate's reader (``meshes.prepare.read_geometry``: the same parser, checks and
+    triangles as rendered), a ``--meshes``/``--bop`` source with other axes rotated into
+    ShapeNet's frame, as it was rendered.
 
     ``get()`` returns the ``trimesh.Trimesh`` or None; ``path`` is the file used,
     ``reason`` why there is none (not found, or it does not load).
@@ -149,16 +150,11 @@ class InstanceMesh:
             if self.path is not None:
                 import trimesh
 
-                try:
-                    mesh = trimesh.load(str(self.path), force="mesh", process=False, skip_materials=True)
-                    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-                        raise ValueError("no faces")
-                    axes = source_axes(self.record)
-                    if axes != SHAPENET_FRAME:  # rendered rotated into ShapeNet's frame: so are the checks
-                        mesh = trimesh.Trimesh(to_shapenet_frame(mesh.vertices, *axes), mesh.faces, process=False)
-                    self._mesh = mesh
-                except Exception as exc:  # trimesh raises many types on bad files
-                    self.load_error = f"{type(exc).__name__}: {exc}"
+                try:  # generate's own reader: the same parse, checks and triangles as rendered
+                    vertices, triangles = read_geometry(self.path, source_axes(self.record))
+                    self._mesh = trimesh.Trimesh(vertices, triangles, process=False)
+                except MeshError as exc:
+                    self.load_error = str(exc)
                     self.reason = f"the mesh does not load ({self.load_error})"
         return self._mesh
 

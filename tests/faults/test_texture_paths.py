@@ -298,13 +298,13 @@ def test_link_to_a_regular_mesh_is_followed(tmp_path):
 
 
 def test_canonical_geometry_equals_the_input(tmp_path):
-    """Quads and n-gons as read, negative indices, line continuations, vt/vn per corner."""
+    """Quads split into the shared triangles, negative indices, line continuations, vt/vn per corner."""
     text = ("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0.5 1.5 0.25\nvt 0 0\nvt 1 0\nvt 1 1\nvn 0 0 1\n"
             "f 1/1/1 2/2/1 3/3/1 4/3/1\nf -2 -3 \\\n -1\ns 1\nf 1//1 2//1 5//1\n")
     (tmp_path / "q.obj").write_text(text)
     result = prepare(tmp_path / "q.obj", tmp_path / "work")
     faces = [l for l in result.obj_path.read_text().splitlines() if l.startswith("f ")]
-    assert faces == ["f 1/1/1 2/2/1 3/3/1 4/3/1", "f 4 3 5", "f 1//1 2//1 5//1"]
+    assert faces == ["f 1/1/1 2/2/1 3/3/1", "f 1/1/1 3/3/1 4/3/1", "f 4 3 5", "f 1//1 2//1 5//1"]
     assert result.faces == 4  # triangles
     np.testing.assert_allclose(result.centre, [0.5, 0.75, 0.125])
     mesh = trimesh.load(str(result.obj_path), force="mesh", process=False, skip_materials=True)
