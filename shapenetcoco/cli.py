@@ -278,18 +278,15 @@ def chamfer(a, b, max_points, seed):
 
 @main.command("fetch-photos", short_help="Fetch 12 sharp licensed photographs for --backgrounds.")
 @click.argument("dest", type=click.Path(path_type=Path))
-@click.option("--deb", type=click.Path(path_type=Path, exists=True, dir_okay=False),
+@click.option("--deb", type=click.Path(path_type=Path), metavar="FILE",
               help="An already downloaded mate-backgrounds_*.deb [default: apt-get download it].")
 def fetch_photos(dest, deb):
     """Fetch the nature photographs of Debian's mate-backgrounds (GPL-2+) into DEST with their
-    licences (LICENSES.json, copyright); then use them with --backgrounds DEST."""
-    from .sources.backgrounds import BackgroundError, fetch_wallpapers
+    licences (LICENSES.json, copyright); then use them with --backgrounds DEST. DEST is new (in
+    an existing folder), empty, or one fetch-photos wrote; its files are replaced whole."""
+    from .sources.backgrounds import fetch_wallpapers
 
-    try:
-        folder = fetch_wallpapers(dest, deb=deb)
-    except BackgroundError as exc:
-        click.echo(f"shapenetcoco fetch-photos: error: {exc}", err=True)
-        sys.exit(1)
+    folder = fetch_wallpapers(dest, deb=deb)
     click.echo(f"photos: {folder} (use: shapenetcoco generate OUT --backgrounds {dest})")
 
 

@@ -2,6 +2,8 @@
 
 - a :class:`errors.UserError` (a bad option, an unreadable input, an OUT that is not ours)
   is one line on stderr, ``<command path>: error: <what>``, and exit code 2;
+- a :class:`errors.DiskFull` (the disk filled while a command wrote) is such a line and exit
+  code 3;
 - any other exception is a bug: its traceback, a line asking for a report, exit code 1;
 - a closed stdout (``shapenetcoco verify OUT | head``) ends the command quietly.
 
@@ -18,10 +20,11 @@ import traceback
 import click
 
 from . import __version__
-from .errors import UserError
+from .errors import DiskFull, UserError
 
 EXIT_BUG = 1
 EXIT_USAGE = 2
+EXIT_DISK_FULL = 3
 BUG_REPORT = ("shapenetcoco {version}: this is a bug in shapenetcoco, not a mistake in your input; "
               "please report it with the traceback above and the command you ran")
 
@@ -45,6 +48,9 @@ class CommandGroup(click.Group):
         except UserError as exc:
             click.echo(f"{command_name(ctx)}: error: {exc}", err=True)
             ctx.exit(EXIT_USAGE)
+        except DiskFull as exc:
+            click.echo(f"{command_name(ctx)}: error: {exc}", err=True)
+            ctx.exit(EXIT_DISK_FULL)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
             raise
         except BrokenPipeError:  # the reader of stdout went away: nothing left to say

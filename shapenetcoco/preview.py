@@ -7,9 +7,16 @@ grid of random instances, counts per split and category, a histogram of object
 coverage per view). ``--ply`` and ``--html`` export an instance's union point
 cloud. Drawing is numpy + Pillow (``shapenetcoco.viz``).
 
+Every output (``-o``, ``--ply``, ``--html``, ``--layout``) goes through the contained writer
+(``dataset/writer.py``), checked before anything is drawn: its folder must exist (preview
+makes no folders: a mistyped path is refused, never created), it may not be a folder, a link,
+a FIFO or a device, nor lie inside PATH; a file there is replaced whole (written under a
+temporary name beside it, then renamed).
+
 Exit codes: 0 written; 2 bad usage (one line ``shapenetcoco preview: error: ...``,
-also for a PATH that is neither an instance nor a dataset); 1 a missing or
-corrupt file (the line names it).
+also for a PATH that is neither an instance nor a dataset, and an output that cannot be
+written); 1 a missing or corrupt file (the line names it); 3 the disk filled while writing
+(nothing half-written is left).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from pathlib import Path
 
 import click
 
+from .dataset import writer
 from .viz.data import PreviewError, usage
 
 IMAGE_SUFFIXES = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG", ".webp": "WEBP"}
@@ -57,18 +65,24 @@ def parse_views(text: str | None, available: list[int]) -> list[int] | None:
     return out
 
 
-def _check_output(arg: str, path: Path | None, suffixes) -> None:
+def _check_output(arg: str, path: Path | None, suffixes, source: Path) -> Path | None:
+    """The output ``path`` of ``arg`` checked before any drawing (suffix, then the contained
+    writer's rules, outside the input ``source``); returned as given, or None when not given."""
     if path is None:
-        return
+        return None
     if path.suffix.lower() not in suffixes:
         raise usage(f"{arg}: {path} should end in {' or '.join(sorted(suffixes))}")
-    if path.exists() and path.is_dir():
-        raise usage(f"{arg}: {path} is a folder")
+    writer.check_file(arg, path, inputs=[("PATH", source)])
+    return path
 
 
 def _save_image(image, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    image.save(path, format=IMAGE_SUFFIXES[path.suffix.lower()])
+    with writer.staged(path, "-o") as tmp:
+        image.save(tmp, format=IMAGE_SUFFIXES[path.suffix.lower()])
+
+
+def _write_layout(layout: dict, path: Path) -> None:
+    writer.write_file(path, json.dumps(layout, indent=1), "--layout")
 
 
 @click.command("preview", short_help="Contact sheet of an instance, or a grid of a dataset.")
@@ -106,10 +120,10 @@ def command(path, output, views_text, n_instances, seed, tile_width, ply, html, 
             raise usage("-o: required: nothing to write; give -o FILE.png" +
                         (" (or --ply FILE.ply / --html FILE.html for the point cloud)" if kind == "instance"
                          else " (a dataset folder gives a grid image only)"))
-        _check_output("-o", output, IMAGE_SUFFIXES)
-        _check_output("--ply", ply, {".ply"})
-        _check_output("--html", html, {".html", ".htm"})
-        _check_output("--layout", layout_path, {".json"})
+        output = _check_output("-o", output, IMAGE_SUFFIXES, path)
+        ply = _check_output("--ply", ply, {".ply"}, path)
+        html = _check_output("--html", html, {".html", ".htm"}, path)
+        layout_path = _check_output("--layout", layout_path, {".json"}, path)
         if layout_path is not None and output is None:
             raise usage("--layout: describes the image of -o, which is not given")
         if tile_width is not None and not 16 <= tile_width <= 2048:
@@ -154,23 +168,22 @@ def _instance(path, output, views_text, seed, tile_width, ply, html, max_points,
         written.append(f"wrote {output} ({image.width}x{image.height}, {len(layout['rows'])} view rows, "
                        f"{len(cloud):,} cloud points)")
         if layout_path is not None:
-            layout_path.parent.mkdir(parents=True, exist_ok=True)
-            layout_path.write_text(json.dumps(layout, indent=1))
+            _write_layout(layout, layout_path)
             written.append(f"wrote {layout_path}")
     else:
         cloud = Cloud.concat([view_cloud(data.load_view(inst.path, v)) for v in inst.views])
     if ply is not None:
-        ply.parent.mkdir(parents=True, exist_ok=True)
-        write_ply(ply, cloud, [f"shapenetcoco preview: union of both layers over {len(inst.views)} views of "
-                               f"{inst.key} ({inst.category})",
-                               "x y z = NOCS; colour = Color_00 at layer 00, Color_01 (peeled) at layer 01"])
+        with writer.staged(ply, "--ply") as tmp:
+            write_ply(tmp, cloud, [f"shapenetcoco preview: union of both layers over {len(inst.views)} views of "
+                                   f"{inst.key} ({inst.category})",
+                                   "x y z = NOCS; colour = Color_00 at layer 00, Color_01 (peeled) at layer 01"])
         written.append(f"wrote {ply} ({len(cloud):,} points)")
     if html is not None:
         from .viz.html import write_html
 
-        html.parent.mkdir(parents=True, exist_ok=True)
-        info = write_html(html, cloud, f"{inst.category} {inst.model_id} ({inst.split}, {len(inst.views)} views)",
-                          max_points, seed)
+        with writer.staged(html, "--html") as tmp:
+            info = write_html(tmp, cloud, f"{inst.category} {inst.model_id} ({inst.split}, {len(inst.views)} views)",
+                              max_points, seed)
         written.append(f"wrote {html} ({info['points']:,} of {info['total']:,} points, "
                        f"{info['bytes'] / 1e6:.1f} MB)")
     return written
@@ -186,7 +199,6 @@ def _dataset(path, output, n, seed, tile_width, coverage_instances, layout_path)
     written = [f"wrote {output} ({image.width}x{image.height}, {len(layout['cells'])} of "
                f"{layout['instances']} instances)"]
     if layout_path is not None:
-        layout_path.parent.mkdir(parents=True, exist_ok=True)
-        layout_path.write_text(json.dumps(layout, indent=1))
+        _write_layout(layout, layout_path)
         written.append(f"wrote {layout_path}")
     return written

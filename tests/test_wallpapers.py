@@ -90,7 +90,8 @@ def test_fetch_from_a_built_deb(tmp_path):
         "./usr/share/doc/mate-backgrounds/copyright": COPYRIGHT.encode(),
     })
     dest = fetch_wallpapers(tmp_path / "walls", deb=deb)
-    assert sorted(p.name for p in dest.iterdir()) == ["LICENSES.json", "copyright", "red.png", "special-blue.png"]
+    assert sorted(p.name for p in dest.iterdir()) == [".shapenetcoco-photos", "LICENSES.json", "copyright", "red.png",
+                                                      "special-blue.png"]  # the mark: a folder fetch-photos made
     assert json.loads((dest / "LICENSES.json").read_text()) == {"red.png": "CC-BY-SA-3.0",
                                                                 "special-blue.png": "CC0-1.0"}
     src = PhotoFolder(dest)
@@ -149,7 +150,8 @@ def test_fetch_the_real_package(tmp_path):
 
 
 def test_fetch_photos_command(tmp_path):
-    """The CLI command fetches into DEST from a given .deb and answers errors in one line."""
+    """The CLI command fetches into DEST from a given .deb and answers errors in one line (exit 2, as
+    every command's user errors)."""
     import subprocess
     import sys
 
@@ -164,4 +166,4 @@ def test_fetch_photos_command(tmp_path):
     (tmp_path / "junk.deb").write_bytes(b"junk")
     done = subprocess.run([sys.executable, "-m", "shapenetcoco.cli", "fetch-photos", str(tmp_path / "q"), "--deb",
                            str(tmp_path / "junk.deb")], cwd=root, capture_output=True, text=True)
-    assert done.returncode == 1 and done.stderr.count("\n") == 1 and "not a Debian package" in done.stderr
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not a Debian package" in done.stderr

@@ -42,7 +42,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from ..dataset import contract
+from ..dataset import contract, writer
 from .instance import check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
 from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset
@@ -101,7 +101,8 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
 @click.command("verify", short_help="Check that a dataset is intact and geometrically right.")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--quick", is_flag=True, help="Structure and content only (no geometry).")
-@click.option("--json", "json_path", type=click.Path(path_type=Path), help="Write a machine-readable report.")
+@click.option("--json", "json_path", type=click.Path(path_type=Path), callback=writer.file_option,
+              help="Write a machine-readable report (its folder must exist; a file there is replaced whole).")
 @click.option("--workers", type=int, default=1, show_default=True, help="Processes checking instances.")
 @click.option("--meshes", "mesh_root", type=click.Path(path_type=Path),
               help="Folder of the source meshes when they moved: DIR/<synset>/<model_id>/model.obj "
@@ -132,7 +133,7 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
     report = verify(out, quick=quick, workers=workers, progress=not no_progress, tol=tol,
                     mesh_root=str(mesh_root) if mesh_root else None, strict=strict)
     if json_path:
-        json_path.write_text(json.dumps(report.to_json(), indent=1, default=float))
+        writer.write_file(json_path, json.dumps(report.to_json(), indent=1, default=float), "--json")
     if report.in_progress:
         click.echo(f"generation in progress ({report.in_progress}): the dataset is not finished", err=True)
     lines = [f"FAIL {p.check}: {p.path}: {p.message}" for p in report.all_problems()]

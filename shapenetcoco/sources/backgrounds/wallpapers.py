@@ -3,16 +3,24 @@
 :func:`fetch_wallpapers` downloads the package with ``apt-get download``
 (nothing is installed; no root needed), unpacks it in pure Python (a
 ``.deb`` is an ``ar`` archive whose ``data.tar.{xz,gz,bz2}`` member holds
-the files; read with :mod:`tarfile`) and copies into a folder:
+the files; decompressed in full, so a damaged or truncated stream is refused,
+then read with :mod:`tarfile`) and copies into a folder:
 
 * the photographs of ``/usr/share/backgrounds/mate/nature/`` (twelve JPEG
   photographs, 1280x1024 to 2560x1920: a storm over a road, dunes, a meadow,
   flowers, insects, wood, rain drops; GPL-2+, by the authors the copyright
-  file names);
+  file names), each decoded in full before it is written;
 * ``copyright``: the package's Debian copyright file (authors, licence text);
 * ``LICENSES.json``: ``{"<image file name>": "<licence>"}``, each image's
   licence parsed from the machine-readable copyright file (DEP-5: the last
-  ``Files:`` paragraph whose pattern matches the image wins).
+  ``Files:`` paragraph whose pattern matches the image wins). It is the
+  folder's record: removed before the photos are replaced, written last.
+
+The folder is written by the contained writer (:class:`~shapenetcoco.dataset.writer.OutputFolder`):
+DEST is new, empty or ours (it holds :data:`MARK`, or is a photo folder of an earlier version:
+``LICENSES.json``, ``copyright`` and the photos it lists), every file is staged in
+``DEST/.partial/`` and renamed into place (a link there is replaced, never written through),
+and the whole package is read and checked before anything is written.
 
 The folder is then a :class:`~.photos.PhotoFolder` (``--backgrounds
 FOLDER``), whose :meth:`~.photos.PhotoFolder.describe` records the licence
@@ -24,18 +32,25 @@ images are digital artwork, not photographs.)
 
 from __future__ import annotations
 
+import bz2
 import fnmatch
+import gzip
 import io
 import json
+import lzma
 import os
 import shutil
+import stat
 import subprocess
 import tarfile
 import tempfile
+import zlib
 from pathlib import Path, PurePosixPath
 
+from ... import __version__
 from ...dataset.jsonfile import JsonFileError, read_json
-from .base import PHOTO_EXTENSIONS, BackgroundError
+from ...dataset.writer import OutputFolder, describe_mode
+from .base import MAX_PIXELS, PHOTO_EXTENSIONS, BackgroundError
 from .photos import LICENSES_FILE
 
 __all__ = ["PACKAGE", "fetch_wallpapers", "licences_from_copyright", "read_deb_data"]
@@ -46,6 +61,54 @@ PACKAGE = "mate-backgrounds"
 IMAGES_DIR = "usr/share/backgrounds/mate/nature"
 #: The package's copyright file.
 COPYRIGHT = f"usr/share/doc/{PACKAGE}/copyright"
+#: The hidden file that makes a photo folder fetch-photos' own (written first).
+MARK = ".shapenetcoco-photos"
+#: Largest .deb read (the real one is about 47 MB) and largest data.tar it may unpack to.
+MAX_DEB_BYTES = 512 << 20
+MAX_DATA_BYTES = 1 << 30
+#: What a damaged compressed stream raises, by module.
+STREAM_ERRORS = (lzma.LZMAError, zlib.error, OSError, ValueError)
+DECOMPRESSORS = {".xz": lzma.LZMAFile, ".lzma": lzma.LZMAFile, ".bz2": bz2.BZ2File,
+                 ".gz": lambda fileobj: gzip.GzipFile(fileobj=fileobj)}
+
+
+def check_deb(deb) -> Path:
+    """The ``--deb`` path, checked without opening it: a regular file within the size limit
+    (a FIFO or device would block a read or never end); :class:`BackgroundError` otherwise."""
+    deb = Path(deb).expanduser()
+    try:
+        st = os.stat(deb)
+    except FileNotFoundError:
+        broken = " (a broken link)" if os.path.islink(deb) else ""
+        raise BackgroundError(f"--deb: {deb} does not exist{broken}") from None
+    except OSError as exc:
+        raise BackgroundError(f"--deb: cannot read {deb}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise BackgroundError(f"--deb: {deb} {describe_mode(st.st_mode)}, not a Debian package; "
+                              f"give the downloaded {PACKAGE}_*.deb file")
+    if st.st_size > MAX_DEB_BYTES:
+        raise BackgroundError(f"--deb: {deb} is {st.st_size >> 20} MiB, over the {MAX_DEB_BYTES >> 20} MiB "
+                              f"a {PACKAGE} package may be")
+    return deb
+
+
+def _read_package(deb: Path) -> bytes:
+    """The bytes of the checked package ``deb``, opened without blocking and read once."""
+    try:
+        fd = os.open(deb, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise BackgroundError(f"cannot read Debian package {deb}: {exc.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise BackgroundError(f"--deb: {deb} is not a regular file, not a Debian package")
+        try:
+            data = f.read(min(st.st_size, MAX_DEB_BYTES) + 1)
+        except OSError as exc:
+            raise BackgroundError(f"cannot read Debian package {deb}: {exc.strerror}") from None
+    if len(data) > st.st_size:
+        raise BackgroundError(f"{deb} grew while it was read; run again once it is downloaded")
+    return data
 
 
 def _ar_members(data: bytes, source: str):
@@ -66,28 +129,6 @@ def _ar_members(data: bytes, source: str):
         yield name, body
         pos += 60 + size + (size & 1)
 
-
-def read_deb_data(deb: Path) -> tarfile.TarFile:
-    """The ``data.tar.*`` member of the ``.deb`` at ``deb``, opened with :mod:`tarfile`.
-
-    Raises :class:`BackgroundError` (one line: what is wrong, what to do)
-    when the file is not a package or its compression is not supported.
-    """
-    deb = Path(deb)
-    try:
-        raw = deb.read_bytes()
-    except OSError as exc:
-        raise BackgroundError(f"cannot read Debian package {deb}: {exc}") from None
-    for name, body in _ar_members(raw, str(deb)):
-        if name.startswith("data.tar"):
-            if name.endswith(".zst"):
-                raise BackgroundError(f"{deb} stores its files as {name} (zstd), which Python's tarfile cannot "
-                                      "read; unpack it with `dpkg -x` and use the folder instead")
-            try:
-                return tarfile.open(fileobj=io.BytesIO(body), mode="r:*")
-            except (tarfile.TarError, EOFError, OSError) as exc:
-                raise BackgroundError(f"cannot unpack {name} of {deb}: {exc}") from None
-    raise BackgroundError(f"{deb} has no data.tar member: not a Debian binary package")
 
 
 def licences_from_copyright(text: str, paths) -> dict[str, str]:
@@ -129,6 +170,7 @@ def licences_from_copyright(text: str, paths) -> dict[str, str]:
     return out
 
 
+
 def _download(workdir: Path) -> Path:
     apt = shutil.which("apt-get")
     if apt is None:
@@ -148,37 +190,71 @@ def _download(workdir: Path) -> Path:
     return debs[-1]
 
 
-def _complete(dest: Path) -> bool:
+def _decompress(name: str, body: bytes, deb: Path) -> bytes:
+    """The whole uncompressed ``data.tar`` of the member ``name``: every byte of the stream is
+    read, so its checksum is checked; a damaged, truncated or oversized one is refused."""
+    suffix = PurePosixPath(name).suffix
+    if suffix == ".zst":
+        raise BackgroundError(f"{deb} stores its files as {name} (zstd), which Python's tarfile cannot "
+                              "read; unpack it with `dpkg -x` and use the folder instead")
+    if name == "data.tar":
+        return body
+    opener = DECOMPRESSORS.get(suffix)
+    if opener is None:
+        raise BackgroundError(f"{deb} stores its files as {name}, a compression this reader does not know; "
+                              "unpack it with `dpkg -x` and use the folder instead")
+    out = bytearray()
     try:
-        table = read_json(dest / LICENSES_FILE, expect=dict)
-    except JsonFileError:
-        return False
-    return isinstance(table, dict) and bool(table) and all((dest / k).is_file() for k in table) \
-        and (dest / "copyright").is_file()
+        with opener(io.BytesIO(body)) as stream:
+            while chunk := stream.read(1 << 20):
+                out += chunk
+                if len(out) > MAX_DATA_BYTES:
+                    raise BackgroundError(f"{name} of {deb} unpacks to over {MAX_DATA_BYTES >> 20} MiB: "
+                                          f"not the expected {PACKAGE}")
+    except EOFError:
+        raise BackgroundError(f"{name} of {deb} is truncated (the compressed data ends early); "
+                              "download the package again") from None
+    except STREAM_ERRORS as exc:
+        raise BackgroundError(f"{name} of {deb} is damaged ({exc}); download the package again") from None
+    return bytes(out)
 
 
-def fetch_wallpapers(dest: Path, *, deb: Path | None = None) -> Path:
-    """Fetch ``mate-backgrounds``' photographs into ``dest`` as a licensed photo folder; returns ``dest``.
+def read_deb_data(deb: Path) -> tarfile.TarFile:
+    """The ``data.tar.*`` member of the ``.deb`` at ``deb``, unpacked and opened with :mod:`tarfile`.
 
-    Parameters
-    ----------
-    dest : path
-        Folder (created if missing) that receives the images, ``copyright``
-        and ``LICENSES.json`` (module docstring).  If it already holds a
-        complete copy, nothing is downloaded.
-    deb : path, optional
-        An already downloaded ``mate-backgrounds_*.deb`` (~47 MB); default: ``apt-get
-        download`` into a temporary folder (removed afterwards).
-
-    Raises :class:`BackgroundError` with a one-line message (what failed and
-    what to do) when apt-get is missing, the download fails, or the package
-    holds no images.
+    Raises :class:`BackgroundError` (one line: what is wrong, what to do)
+    when the file is not a package, is damaged or truncated, or its compression is not supported.
     """
-    dest = Path(dest).expanduser().absolute()
-    if deb is None and _complete(dest):
-        return dest
-    with tempfile.TemporaryDirectory(prefix="mate-backgrounds-") as tmp:
-        package = Path(deb) if deb is not None else _download(Path(tmp))
+    deb = check_deb(deb)
+    for name, body in _ar_members(_read_package(deb), str(deb)):
+        if name.startswith("data.tar"):
+            data = _decompress(name, body, deb)
+            try:
+                return tarfile.open(fileobj=io.BytesIO(data), mode="r:")
+            except tarfile.TarError as exc:
+                raise BackgroundError(f"cannot unpack {name} of {deb}: {exc}") from None
+    raise BackgroundError(f"{deb} has no data.tar member: not a Debian binary package")
+
+
+def undecodable(data: bytes) -> str | None:
+    """Why the photo ``data`` cannot be used (not an image, truncated, damaged, too big), or None
+    when Pillow decodes every pixel of it."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            if image.width * image.height > MAX_PIXELS:
+                return f"{image.width}x{image.height} is over the {MAX_PIXELS // 1_000_000} MP budget"
+            image.load()
+    except (OSError, SyntaxError, ValueError, EOFError, Image.DecompressionBombError) as exc:
+        return str(exc) or type(exc).__name__
+    return None
+
+
+def _package_contents(package: Path) -> tuple[dict[str, bytes], dict[str, str], str]:
+    """``({photo name: bytes}, {photo name: licence}, copyright text)`` of the package: every
+    photo decoded in full, or :class:`BackgroundError` naming the first that is not."""
+    try:
         with read_deb_data(package) as tar:
             images, copyright_text = {}, None
             for member in tar.getmembers():
@@ -190,19 +266,104 @@ def fetch_wallpapers(dest: Path, *, deb: Path | None = None) -> Path:
                     copyright_text = tar.extractfile(member).read().decode("utf-8", "replace")
                 elif (parent == IMAGES_DIR and not base.startswith(".")
                       and os.path.splitext(base)[1].lower() in PHOTO_EXTENSIONS):
-                    images[name] = member
-            if not images:
-                raise BackgroundError(f"{package} holds no images under /{IMAGES_DIR}: not the expected {PACKAGE}")
-            if copyright_text is None:
-                raise BackgroundError(f"{package} has no /{COPYRIGHT}: the images' licence is unknown")
-            licences = licences_from_copyright(copyright_text, sorted(images))
-            dest.mkdir(parents=True, exist_ok=True)
-            table = {}
-            for name, member in sorted(images.items()):
-                base = PurePosixPath(name).name
-                with tar.extractfile(member) as src, open(dest / base, "wb") as out:
-                    shutil.copyfileobj(src, out)
-                table[base] = licences[name]
-    (dest / "copyright").write_text(copyright_text, encoding="utf-8")
-    (dest / LICENSES_FILE).write_text(json.dumps(table, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-    return dest
+                    images[name] = tar.extractfile(member).read()
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        raise BackgroundError(f"cannot unpack the files of {package}: {exc}; download the package again") from None
+    if not images:
+        raise BackgroundError(f"{package} holds no images under /{IMAGES_DIR}: not the expected {PACKAGE}")
+    if copyright_text is None:
+        raise BackgroundError(f"{package} has no /{COPYRIGHT}: the images' licence is unknown")
+    for name, data in sorted(images.items()):
+        why = undecodable(data)
+        if why:
+            raise BackgroundError(f"{package}: the photo /{name} cannot be decoded ({why}); the package is "
+                                  "damaged: download it again")
+    licences = licences_from_copyright(copyright_text, sorted(images))
+    photos = {PurePosixPath(n).name: data for n, data in images.items()}
+    return photos, {PurePosixPath(n).name: licences[n] for n in images}, copyright_text
+
+
+def _listed(dest: Path) -> dict | None:
+    """DEST's ``LICENSES.json`` when it is a regular file holding a non-empty object, else None."""
+    path = dest / LICENSES_FILE
+    if not os.path.isfile(path) or os.path.islink(path):
+        return None
+    try:
+        table = read_json(path, expect=dict)
+    except JsonFileError:
+        return None
+    return table if table and all(isinstance(k, str) for k in table) else None
+
+
+def _regular(path: Path) -> bool:
+    try:
+        return stat.S_ISREG(os.lstat(path).st_mode)
+    except OSError:
+        return False
+
+
+def _earlier_copy(dest: Path, names: list[str]) -> bool:
+    """Whether DEST, without the mark, is a photo folder an earlier fetch-photos wrote: its
+    ``LICENSES.json``, ``copyright`` and the photos that lists, nothing else."""
+    table = _listed(dest)
+    return table is not None and set(names) <= {LICENSES_FILE, "copyright", *table}
+
+
+def _complete(dest: Path) -> bool:
+    """Whether DEST holds a whole copy: its record lists photos that are all regular files that
+    decode, beside the copyright file."""
+    table = _listed(dest)
+    if table is None or not _regular(dest / "copyright"):
+        return False
+    for name in table:
+        if "/" in name or not _regular(dest / name):
+            return False
+        try:
+            if undecodable((dest / name).read_bytes()):
+                return False
+        except OSError:
+            return False
+    return True
+
+
+def fetch_wallpapers(dest: Path, *, deb: Path | None = None) -> Path:
+    """Fetch ``mate-backgrounds``' photographs into ``dest`` as a licensed photo folder; returns ``dest``.
+
+    Parameters
+    ----------
+    dest : path
+        Folder that receives the images, ``copyright`` and ``LICENSES.json``
+        (module docstring): new (its parent must exist), empty, or one this
+        function wrote.  If it already holds a complete copy and no ``deb`` is
+        given, nothing is downloaded.
+    deb : path, optional
+        An already downloaded ``mate-backgrounds_*.deb`` (~47 MB); default: ``apt-get
+        download`` into a temporary folder (removed afterwards).
+
+    Every path is checked before any work; the package is read and each photo decoded
+    before anything is written. Raises :class:`BackgroundError` or
+    :class:`~shapenetcoco.dataset.writer.OutputError` (one line: what failed and what to
+    do) when DEST cannot be used, apt-get is missing, the download fails, or the package is
+    not a readable ``mate-backgrounds``; :class:`~shapenetcoco.errors.DiskFull` when DEST's
+    disk fills (nothing half-written is left listed).
+    """
+    package = check_deb(deb) if deb is not None else None
+    folder = OutputFolder("DEST", dest, MARK, command="shapenetcoco fetch-photos", earlier=_earlier_copy,
+                          inputs=[("the package", package)],
+                          mark_text=f"made by shapenetcoco {__version__} fetch-photos: its photos, copyright and "
+                                    f"{LICENSES_FILE} here are replaced when it runs again\n")
+    state = folder.check()
+    if package is None and state == "ours" and _complete(folder.path):
+        return folder.path
+    with tempfile.TemporaryDirectory(prefix="mate-backgrounds-") as tmp:
+        photos, licences, copyright_text = _package_contents(package or _download(Path(tmp)))
+    record = json.dumps(licences, indent=1, sort_keys=True) + "\n"
+    with folder:
+        for name, data in sorted(photos.items()):
+            folder.stage(name, data)
+        folder.stage("copyright", copyright_text.encode("utf-8"))
+        folder.stage(LICENSES_FILE, record.encode("utf-8"))
+        folder.discard(LICENSES_FILE)  # the record goes first and comes back last
+        for name in [*sorted(photos), "copyright", LICENSES_FILE]:
+            folder.install(name)
+    return folder.path
