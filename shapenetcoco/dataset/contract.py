@@ -355,7 +355,8 @@ DATASET_KEYS = (
             "the camera in pixels, distance in bounding-box diagonals, the mesh source, split and background "
             "source as given on the command line; a run resumes only the same config"),
     JsonKey("versions", "the versions of shapenetcoco, python, platform, bpy, numpy, trimesh, OpenEXR and "
-            "pillow that wrote it (null: not installed)"),
+            "pillow that wrote it (null: not installed); merge --mixed-versions of shards made by other versions "
+            'adds "shards": [{"generator", "versions", "instances"}], one per shard in the order given'),
     JsonKey("counts", '{"instances", "views", "per_split": {split: instances}, "per_category": {category: '
             "instances}} of the manifest; {} until the first run ends"),
     JsonKey("categories", '{category: {"synset", "id_kind"}}: the folder and what it is, of each such '
