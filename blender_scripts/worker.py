@@ -5,10 +5,13 @@ Runs with the ``bpy`` module (Blender 5.0.1 as a Python module)::
     python blender_scripts/worker.py            # jobs read from stdin, one JSON path per line
 
 For each job path the worker renders every view and answers on the protocol
-stream (the process's original stdout; Blender's own chatter is sent to stderr)
-with one JSON line: ``{"job": path, "ok": true, "timings": {...}}`` or
+stream with one JSON line: ``{"job": path, "ok": true, "timings": {...}}`` or
 ``{"job": path, "ok": false, "error": "..."}``.  An empty line or EOF ends the
-worker.  The job format is documented and checked in ``shapenetcoco/pipeline/job.py``;
+worker. Started by the driver (``shapenetcoco/pipeline/blender.py``), the protocol has
+pipes of its own (``SHAPENETCOCO_PROTOCOL_FDS``), opened by a ``{"ready": true}`` line
+once ``bpy`` is imported, and everything Blender prints goes to the log; run by hand, job
+paths come on stdin and answers on the process's original stdout (Blender's own output
+is sent to stderr).  The job format is documented and checked in ``shapenetcoco/pipeline/job.py``;
 everything random is decided by the driver (``shapenetcoco/pipeline/plan.py``), so a job
 file fully determines its outputs.
 
@@ -403,12 +406,26 @@ def limit_memory() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
 
 
+def protocol_streams():
+    """(jobs, answers): the pipes the driver passed (``SHAPENETCOCO_PROTOCOL_FDS``), or, run by
+    hand, stdin and a copy of stdout whose fd 1 then goes to stderr (Blender's C-level output
+    must not reach the answers)."""
+    fds = os.environ.get("SHAPENETCOCO_PROTOCOL_FDS")
+    if fds:
+        jobs_fd, answers_fd = (int(x) for x in fds.split(","))
+        return os.fdopen(jobs_fd, "r"), os.fdopen(answers_fd, "w", buffering=1)
+    answers = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    return sys.stdin, answers
+
+
 def main() -> int:
     watch_parent()
     limit_memory()
-    protocol = os.fdopen(os.dup(1), "w", buffering=1)
-    os.dup2(2, 1)  # Blender's C-level output goes to stderr, keeping the protocol clean
-    for line in sys.stdin:
+    jobs, protocol = protocol_streams()
+    if os.environ.get("SHAPENETCOCO_PROTOCOL_FDS"):  # the driver waits for this before any job
+        protocol.write(json.dumps({"ready": True, "bpy": bpy.app.version_string, "pid": os.getpid()}) + "\n")
+    for line in jobs:
         path = line.strip()
         if not path:
             break

@@ -193,9 +193,10 @@ def instances(out: Path) -> list[dict]:
 # test_verify (clean), test_scale (single), test_speed_quality (worker), test_cli_rough_edges
 # (oriented), faults/test_hostile_inputs (hostile), faults/test_kills (uninterrupted),
 # faults/test_merge_safety (merge_shards),
-# faults/test_texture_paths (rendered). real_meshes only unpacks meshes: not one of them.
+# faults/test_texture_paths (rendered), faults/test_record_checks (recorded). real_meshes only unpacks meshes: not one of them.
 BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "offset_dataset", "plain", "coco", "tiny", "outputs",
-                    "clean", "single", "worker", "oriented", "hostile", "uninterrupted", "rendered", "merge_shards"}
+                    "clean", "single", "worker", "oriented", "hostile", "uninterrupted", "rendered", "merge_shards",
+                    "recorded"}
 NO_BLENDER, BLENDER_LOG = "SHAPENETCOCO_NO_BLENDER", "SHAPENETCOCO_BLENDER_LOG"
 _EXPLICIT = pytest.StashKey[bool]()  # marked by its own, its param's, its class's or its module's marker
 _LOG_AT = pytest.StashKey[int]()  # size of the log when the test's setup began

@@ -5,7 +5,7 @@ Every writer (``composite``, ``generate``, ``merge``) and every reader (``verify
 so the format lives in one place (README "Data format"; docs/design.md)::
 
     OUT/
-      dataset.json                    FORMAT, generator, variant, seed, config, intrinsics, versions, counts
+      dataset.json                    FORMAT, generator, variant, seed, config, intrinsics, versions, counts, completion
       manifest.jsonl                  one ManifestRecord per finished instance
       failures.jsonl                  one line per instance that failed in the last run
       splits/{train,val,test}.txt     instance keys, one per line
@@ -359,6 +359,11 @@ DATASET_KEYS = (
             'adds "shards": [{"generator", "versions", "instances"}], one per shard in the order given'),
     JsonKey("counts", '{"instances", "views", "per_split": {split: instances}, "per_category": {category: '
             "instances}} of the manifest; {} until the first run ends"),
+    JsonKey("completion", '{"planned", "made", "failed", "state", "reason"}: the instances the last run '
+            'planned, how many of them are listed and how many failed; state "running" from its start until '
+            'it ends (a killed run leaves it), then "finished" (all planned made) or "incomplete" with its '
+            'reason (merge: the sum of its shards\'); verify names an unfinished dataset; {} only before '
+            'the first run begins'),
     JsonKey("categories", '{category: {"synset", "id_kind"}}: the folder and what it is, of each such '
             "category listed", when="a listed category is not in manifests/categories.json"),
 )

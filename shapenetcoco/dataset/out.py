@@ -86,6 +86,14 @@ def check_or_write_dataset(out: Path, record: dict) -> None:
     mf.write_atomic(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
+def update_dataset(out: Path, **fields) -> None:
+    """Rewrite OUT's dataset.json (already checked by :func:`check_or_write_dataset`) with
+    ``fields`` set, atomically."""
+    path = Path(out) / contract.DATASET_JSON
+    record = read_json(path, limit="dataset", expect=dict)
+    mf.write_atomic(path, json.dumps(dict(record, **fields), indent=1, sort_keys=True) + "\n")
+
+
 def foreign_partial(out) -> str | None:
     """Why ``OUT/.partial`` may not be removed (a link, a file, a folder without
     :data:`contract.PARTIAL_MARK`: someone else's, or of a version before the mark), or None when it is

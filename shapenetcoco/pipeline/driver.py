@@ -36,9 +36,9 @@ from ..dataset import contract
 from ..dataset import manifest as mf
 from ..dataset.exr import ExrError
 from ..dataset.out import (DatasetMismatch, OutUnusable, check_or_write_dataset, clear_partial, hold_lock,
-                           make_partial, only_view_files, sweep_unlisted, write_index)
+                           make_partial, only_view_files, sweep_unlisted, update_dataset, write_index)
 from ..sources.items import MeshItem
-from .blender import RenderError
+from .blender import RenderError, WorkerStartError
 from .build import Built, BuildSpec, RemoteError, failure_reason, partial_dir, portable_text, source_record
 from .settings import RenderSettings, RunSettings
 
@@ -94,8 +94,9 @@ def versions() -> dict:
     return out
 
 
-def dataset_record(settings: RenderSettings, counts: dict | None = None) -> dict:
-    """dataset.json: the format, the generator, the settings that shaped the data, versions, counts."""
+def dataset_record(settings: RenderSettings, counts: dict | None = None, completion: dict | None = None) -> dict:
+    """dataset.json: the format, the generator, the settings that shaped the data, versions, counts,
+    and how far the last run got (``Generator.completion``; {} before a run begins)."""
     return {
         "format": contract.FORMAT,
         "generator": {"name": "shapenetcoco", "version": __version__},
@@ -105,6 +106,7 @@ def dataset_record(settings: RenderSettings, counts: dict | None = None) -> dict
         "config": settings.record(),
         "versions": versions(),
         "counts": counts or {},
+        "completion": completion or {},
     }
 
 
@@ -180,7 +182,25 @@ class Generator:
             for synset in self.synsets:
                 (out / split / synset).mkdir(parents=True, exist_ok=True)
         self.done = set(records)
+        # until the run ends, OUT says it is being made: a run killed on the way leaves "running"
+        update_dataset(out, completion=self.completion(self.done, state="running"))
         return self.done
+
+    def completion(self, listed: set[str], state: str | None = None) -> dict:
+        """dataset.json's ``completion``: the instances this run planned, how many of them are
+        listed, how many failed, and ``state``: ``finished`` (every planned instance listed),
+        ``incomplete`` (with its ``reason``) or ``running``. Only end states are recorded, never
+        times: a resumed run that finishes writes what an uninterrupted one writes."""
+        planned = {item.key for item in self.items}
+        made = len(planned & set(listed))
+        record = {"planned": len(planned), "made": made, "failed": self.summary.failed}
+        if state is None:
+            state = "finished" if made == len(planned) else "incomplete"
+        record["state"] = state
+        if state == "incomplete":
+            record["reason"] = ("the disk was full" if self.summary.stopped else "interrupted"
+                                if self.summary.interrupted else f"{self.summary.failed} failed (failures.jsonl)")
+        return record
 
     # ------------------------------------------------------------------ one instance
 
@@ -239,6 +259,12 @@ class Generator:
 
     def fail(self, item: MeshItem, exc: BaseException) -> None:
         shutil.rmtree(partial_dir(self.out, item.key), ignore_errors=True)
+        if isinstance(exc, WorkerStartError):  # nothing can render: stop, and blame no mesh
+            with self.lock:
+                self.summary.stopped = self.summary.stopped or (
+                    f"{exc}; fix the installation (pip check; python -c 'import bpy') and run the same "
+                    "command again")
+            return
         if disk_full(self.out, exc):
             free = shutil.disk_usage(self.out).free / 2**20
             with self.lock:
@@ -332,7 +358,14 @@ class Generator:
                 f"the disk holding {self.out} is full; free some space and run the same command again")
         self.summary.seconds = time.perf_counter() - start
         self.log_run(cpu0, run, getattr(executor, "pin_cores", None))
+        self.release()
         return self.summary
+
+    def release(self) -> None:
+        """Let go of OUT's lock (the run is over: another run or verify may use OUT)."""
+        if getattr(self, "lock_file", None) is not None:
+            self.lock_file.close()
+            self.lock_file = None
 
     def log_run(self, cpu0: os.times_result, run: RunSettings, pin_cores: int | None) -> None:
         """One line per run in ``.logs/runs.jsonl``: how it went (workers, threads, pinning,
@@ -350,6 +383,8 @@ class Generator:
     def write_splits_and_counts(self) -> None:
         """Sort the manifest by key (the same bytes whatever the order instances finished in,
         and for merged shards), then write the splits and dataset.json's counts."""
-        write_index(self.out, mf.read_lines(self.out / contract.MANIFEST), dataset_record(self.settings))
+        records = mf.read_lines(self.out / contract.MANIFEST)
+        listed = {contract.record_key(r) for r in records}
+        write_index(self.out, records, dataset_record(self.settings, completion=self.completion(listed)))
 
 

@@ -34,6 +34,7 @@ from ..meshes import prepare
 from ..sources.items import MeshItem
 
 MEMORY_ENV = "SHAPENETCOCO_PREPARE_MEMORY_MB"
+START_TIMEOUT = 120.0  # seconds for a helper to import its modules
 _HEADER = struct.Struct("<Q")
 
 
@@ -99,16 +100,29 @@ class Preparer:
                 stream.close()
             self.proc = None
 
+    def _ready(self) -> None:
+        """Wait for the new helper's first answer, sent once its modules are imported: its start
+        is not counted against a mesh's --timeout."""
+        try:
+            kind, _ = _read(self.proc.stdout.fileno(), time.monotonic() + START_TIMEOUT)
+        except (TimeoutError, EOFError):
+            kind = None
+        if kind != "ready":
+            self.close()
+            raise PrepareBug(f"the mesh-preparing helper (python -m shapenetcoco.pipeline.limits) did not start "
+                             f"within {START_TIMEOUT:.0f} s")
+
     def run(self, item: MeshItem, work: Path, timeout: float) -> prepare.PreparedMesh:
         if self.proc is None or self.proc.poll() is not None:
             self.close()
             self.proc = self._start()
+            self._ready()
         try:
             _write(self.proc.stdin, (item, Path(work)))
             kind, value = _read(self.proc.stdout.fileno(), time.monotonic() + timeout)
         except TimeoutError:
             self.close()
-            raise prepare.MeshError(f"mesh {item.path}: preparing it took over {timeout:g} s (--timeout); "
+            raise prepare.MeshError(f"mesh {item.path}: timed out after {timeout:g} s (--timeout) preparing it; "
                                     "stopped: simplify the mesh or raise --timeout") from None
         except (EOFError, BrokenPipeError):
             code = self.proc.wait()
@@ -166,6 +180,7 @@ def _serve() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # nothing else may write into the answer stream
+    _write(stdout, ("ready", os.getpid()))
     while True:
         try:
             item, work = _read(stdin.fileno(), None)

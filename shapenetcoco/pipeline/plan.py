@@ -54,6 +54,44 @@ def environment(background, spec: dict, world_to_camera: np.ndarray) -> dict:
             "strength": float(spec["exposure"])}
 
 
+def planned_views(settings: RenderSettings, key: str, centre, diagonal: float) -> list[dict]:
+    """What the seed decides about each view of instance ``key`` apart from its background:
+    ``{"K", "world_to_camera", "lights", "azimuth", "elevation", "distance",
+    "distance_normalised"}`` per view (``K`` (3, 3) and ``world_to_camera`` (4, 4) as nested
+    lists; angles in degrees, distance in the mesh's units). ``centre`` (3,) and ``diagonal``
+    are the mesh's NOCS box. verify calls it again to check a dataset's jobs and cameras
+    against its dataset.json."""
+    seed = int(settings.seed)
+    intr = settings.intrinsics
+    cam_rng = stream(seed, key, "cameras")
+    light_rng = stream(seed, key, "lights")
+    out = []
+    for _ in range(int(settings.views)):
+        cam = cameras.sample_view(cam_rng, intr, settings, diagonal, centre)
+        lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"], diagonal, settings)
+        out.append({"K": intr.K.tolist(), "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights,
+                    **{k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}})
+    return out
+
+
+def render_section(settings: RenderSettings, key: str, distances: list[float], diagonal: float,
+                   device: str) -> dict:
+    """The job's ``render`` object of instance ``key`` whose views lie at ``distances``."""
+    intr = settings.intrinsics
+    render_seed = int.from_bytes(hashlib.sha256(f"{int(settings.seed)}/{key}/render".encode()).digest()[:4], "big")
+    return {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
+            "denoise": settings.denoise, "max_bounces": int(settings.max_bounces),
+            "denoise_quality": settings.denoise_quality, "denoise_passes": settings.denoise_passes,
+            "adaptive_threshold": float(settings.adaptive_threshold), "crop": bool(settings.crop),
+            "sampling_pattern": settings.sampling_pattern, "light_tree": bool(settings.light_tree),
+            "environment_map": int(settings.environment_map),
+            "layers": int(settings.layers), "seed": render_seed, "rgb": True,
+            "engine": settings.engine, "device": device,
+            # every surface point lies within half a diagonal of the box centre
+            "clip_start": max(min(distances) - 0.6 * diagonal, 1e-4 * diagonal),
+            "clip_end": max(distances) + 0.6 * diagonal}
+
+
 def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,
               background=None, *, device: str = DEFAULTS["render.device"]) -> tuple[dict, list[dict], list]:
     """The job of one instance, per-view metadata, and per-view background images.
@@ -63,52 +101,34 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
     white) and the view's warnings (a list, empty when none), all JSON-able,
     and backgrounds[i] is the (H, W, 3) float32 linear background or None.
     """
-    seed = int(settings.seed)
     intr = settings.intrinsics
-    cam_rng = stream(seed, item.key, "cameras")
-    light_rng = stream(seed, item.key, "lights")
-    bg_rng = stream(seed, item.key, "backgrounds")
+    bg_rng = stream(int(settings.seed), item.key, "backgrounds")
     views, meta, images = [], [], []
-    distances = []
     mode = lighting_mode(settings)
-    for index in range(int(settings.views)):
-        cam = cameras.sample_view(cam_rng, intr, settings, mesh.diagonal, mesh.centre)
-        lights = cameras.lights_for_view(light_rng, cam["world_to_camera"], cam["distance"],
-                                         mesh.diagonal, settings)
-        distances.append(cam["distance"])
-        views.append({"index": index, "K": intr.K.tolist(),
-                      "world_to_camera": cam["world_to_camera"].tolist(), "lights": lights})
+    planned = planned_views(settings, item.key, mesh.centre, mesh.diagonal)
+    for index, cam in enumerate(planned):
+        views.append({"index": index, "K": cam["K"], "world_to_camera": cam["world_to_camera"],
+                      "lights": cam["lights"]})
         view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
         image, view_meta["background"], view_meta["warnings"] = None, {"kind": "white"}, []
         if background is not None:
             spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height, intrinsics=intr)
             view_meta["background"] = spec
             view_meta["warnings"] = list(warnings)
-        view_meta["lighting"] = {"mode": "camera", "lights": len(lights)}
+        view_meta["lighting"] = {"mode": "camera", "lights": len(cam["lights"])}
         if mode == "environment":
-            env = environment(background, view_meta["background"], cam["world_to_camera"])
+            env = environment(background, view_meta["background"], np.array(cam["world_to_camera"]))
             views[-1]["environment"], views[-1]["lights"] = env, []
             view_meta["lighting"] = {"mode": "environment", "panorama": view_meta["background"]["path"],
                                      "world_to_panorama": env["rotation"], "strength": env["strength"]}
         meta.append(view_meta)
         images.append(image)
-    render_seed = int.from_bytes(hashlib.sha256(f"{seed}/{item.key}/render".encode()).digest()[:4], "big")
     job = {
         "version": JOB_VERSION,
         "key": item.key,
         "mesh": {"path": str(mesh.obj_path)},
         "nocs": {"centre": [float(x) for x in mesh.centre], "diagonal": float(mesh.diagonal)},
-        "render": {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
-                   "denoise": settings.denoise, "max_bounces": int(settings.max_bounces),
-                   "denoise_quality": settings.denoise_quality, "denoise_passes": settings.denoise_passes,
-                   "adaptive_threshold": float(settings.adaptive_threshold), "crop": bool(settings.crop),
-                   "sampling_pattern": settings.sampling_pattern, "light_tree": bool(settings.light_tree),
-                   "environment_map": int(settings.environment_map),
-                   "layers": int(settings.layers), "seed": render_seed, "rgb": True,
-                   "engine": settings.engine, "device": device,
-                   # every surface point lies within half a diagonal of the box centre
-                   "clip_start": max(min(distances) - 0.6 * mesh.diagonal, 1e-4 * mesh.diagonal),
-                   "clip_end": max(distances) + 0.6 * mesh.diagonal},
+        "render": render_section(settings, item.key, [c["distance"] for c in planned], mesh.diagonal, device),
         "world": dict(settings.world),
         "views": views,
         "raw_dir": str(raw_dir),

@@ -123,6 +123,11 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
     if (not (out / contract.DATASET_JSON).exists()
                             and not (out / contract.MANIFEST).exists()):
         usage_error(f"OUT: {out} is not a dataset (no dataset.json or manifest.jsonl)")
+    if json_path is not None:  # the report is verify's only output: never among what it checks
+        try:
+            writer.check_apart("--json", json_path, [("the dataset", out)])
+        except writer.OutputError as exc:
+            usage_error(str(exc))
     if workers < 1:
         usage_error("--workers: must be >= 1")
     if not (chamfer_max > 0 and math.isfinite(chamfer_max)):

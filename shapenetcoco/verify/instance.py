@@ -24,6 +24,7 @@ from ..dataset import manifest as mf
 from ..dataset.exr import ExrError, read_channels
 from .geometry import check_against_mesh, check_geometry
 from .mesh import InstanceMesh, edge_footprint
+from .record import check_record
 from .report import InstanceResult, Problem, Tolerances
 
 PHOTO = "Color_00 against the background photo"  # skip names in the summary line
@@ -122,6 +123,8 @@ def _check_instance(out: Path, record: dict, meta: dict, quick: bool, tol: Toler
             problem(relpath, "structure", f"size {st.st_size} bytes, manifest says {info['bytes']} (truncated or changed)")
         elif mf.sha256_file(path) != info["sha256"]:
             problem(relpath, "structure", "sha256 differs from the manifest (file changed)")
+    stage["check"] = "record"
+    check_record(out, record, meta, problem)
     intr = meta.get("intrinsics", {}) if isinstance(meta, dict) else {}
     intr = intr if isinstance(intr, dict) else {}
     mesh = InstanceMesh(out, record, mesh_root)

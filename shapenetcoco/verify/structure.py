@@ -139,10 +139,47 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
                        f"{key} is in split {members[key][0]} but the manifest says {record['split']}")
     check_folders(out, listed, report)
     check_categories(meta, records, report)
+    check_counts(meta, records, report)
+    check_completion(meta, report)
+
+
+def check_counts(meta: dict | None, records: list[dict], report: Report) -> None:
+    """dataset.json's counts against the manifest: instances, views, per split, per category."""
     counts = meta.get("counts") if meta is not None else None
-    if isinstance(counts, dict) and counts.get("instances") not in (None, len(records)):
-        report.add("dataset.json", "structure",
-                   f"counts.instances is {meta['counts']['instances']} but the manifest lists {len(records)}")
+    if not isinstance(counts, dict):
+        return
+    safe = [r for r in records if not r.get(UNSAFE)]
+    listed = {"instances": len(records), "views": sum(r["views"] for r in safe) if len(safe) == len(records) else None,
+              "per_split": {s: sum(r["split"] == s for r in records) for s in contract.SPLITS}, "per_category": {}}
+    for r in records:
+        listed["per_category"][r.get("category")] = listed["per_category"].get(r.get("category"), 0) + 1
+    for field, value in listed.items():
+        if value is not None and field in counts and counts[field] != value:
+            report.add("dataset.json", "record", f"counts.{field} is {counts[field]!r} but the manifest lists {value!r}")
+
+
+def check_completion(meta: dict | None, report: Report) -> None:
+    """A NOTE (a FAIL with --strict) where dataset.json says the last run did not make every
+    instance it planned (``completion``, written by generate and merge)."""
+    completion = meta.get("completion") if isinstance(meta, dict) else None
+    if completion is None or completion == {}:  # a dataset of an earlier version; {}: no run began yet
+        return
+    if not isinstance(completion, dict) or completion.get("state") not in ("finished", "incomplete", "running"):
+        report.add("dataset.json", "record", f"completion {completion!r} is not a completion record")
+        return
+    made, planned = completion.get("made"), completion.get("planned")
+    if completion["state"] == "finished" and made == planned:
+        return
+    if completion["state"] == "finished":
+        report.add("dataset.json", "record", f"completion says finished but made {made!r} of {planned!r} planned")
+    elif completion["state"] == "running":
+        report.note("dataset.json", "complete", f"incomplete: the last run did not finish (killed, out of disk, or "
+                                                f"still running): {made} of {planned} planned instances were made "
+                                                "when it began; run the same command again to finish it")
+    else:
+        report.note("dataset.json", "complete", f"incomplete: the last run made {made} of {planned} planned "
+                                                f"instances ({completion.get('reason')}); run the same command "
+                                                "again to finish it")
 
 
 def check_categories(meta: dict | None, records: list[dict], report: Report) -> None:

@@ -349,7 +349,7 @@ def test_preparation_is_stopped_at_the_timeout_and_the_next_mesh_is_made(tmp_pat
 
     slow = MeshItem("thing", "slow", "thing", str(big_obj(tmp_path / "slow.obj", 300_000)))
     start = time.perf_counter()
-    with pytest.raises(prepare.MeshError, match=r"preparing it took over 0.2 s \(--timeout\)"):
+    with pytest.raises(prepare.MeshError, match=r"timed out after 0.2 s \(--timeout\) preparing it"):
         prepare_within(slow, tmp_path / "w1", None, timeout=0.2, memory_mb=None)
     assert time.perf_counter() - start < 10
     (tmp_path / "ok.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
