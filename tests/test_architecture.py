@@ -6,7 +6,10 @@
 - the Blender worker imports only the job schema and the EXR reader of the package;
 - only ``shapenetcoco/model/`` and the CLI import the optional reference model;
 - the package never imports bpy; Blender code lives in ``blender_scripts/``;
-- no module over 500 lines unless its docstring says why ("long because").
+- no module over 500 lines unless its docstring says why ("long because");
+- the one import that runs up the layers: the package's ``__init__`` re-exports the public
+  reading API (``shapenetcoco.open_dataset``) from a module-level ``__getattr__`` (PEP 562),
+  so nothing is imported until a user asks for it (:data:`FACADE`).
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "shapenetcoco"
 MAX_LINES = 500
+#: What ``shapenetcoco/__init__.py``'s lazy ``__getattr__`` may import: the public reading API.
+FACADE = {"shapenetcoco.dataset.reader"}
 
 
 def module_name(path: Path) -> str:
@@ -35,7 +40,10 @@ def imported(path: Path, name: str, known: set[str]) -> set[str]:
     """Package modules that ``path`` (module ``name``) imports anywhere in its body."""
     package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
     found = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    if name == "shapenetcoco":  # the lazy facade is checked on its own (test_the_facade_is_lazy)
+        tree.body = [n for n in tree.body if not (isinstance(n, ast.FunctionDef) and n.name == "__getattr__")]
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             targets = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
@@ -167,7 +175,32 @@ def test_the_worker_imports_only_the_job_and_the_exr_reader():
         assert graph()[module] <= {"shapenetcoco.errors"}, (module, graph()[module])
     for package in ("shapenetcoco", "shapenetcoco.pipeline", "shapenetcoco.dataset"):  # run on the way there
         body = ast.parse(modules()[package].read_text()).body
-        assert all(isinstance(n, ast.Expr) or (isinstance(n, ast.Assign)) for n in body), f"{package} imports"
+        assert all(isinstance(n, (ast.Expr, ast.Assign)) or (package == "shapenetcoco" and isinstance(
+            n, ast.FunctionDef) and n.name == "__getattr__") for n in body), f"{package} imports"
+
+
+def test_the_facade_is_lazy():
+    """``shapenetcoco/__init__.py`` imports nothing when it runs; its ``__getattr__`` imports only
+    the reading API, and only when ``shapenetcoco.open_dataset`` is asked for."""
+    tree = ast.parse(modules()["shapenetcoco"].read_text())
+    lazy = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "__getattr__"]
+    assert len(lazy) == 1
+    found = set()
+    for node in ast.walk(lazy[0]):
+        if isinstance(node, ast.ImportFrom):
+            base = "shapenetcoco" + ("." + node.module if node.module else "") if node.level == 1 else node.module
+            found |= {f"{base}.{a.name}" if f"{base}.{a.name}" in modules() else base for a in node.names}
+        elif isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+    assert found and found <= FACADE, found
+    import subprocess
+    import sys
+
+    code = ("import sys, shapenetcoco; before = 'shapenetcoco.dataset.reader' in sys.modules; "
+            "shapenetcoco.open_dataset; print(before, 'shapenetcoco.dataset.reader' in sys.modules, "
+            "'torch' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert done.stdout.split() == ["False", "True", "False"], done.stdout + done.stderr
 
 
 def test_only_model_and_cli_import_the_model():

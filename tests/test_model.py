@@ -268,7 +268,7 @@ def test_dlt_synthetic_exact():
 
 def test_dlt_recovers_true_camera_from_ground_truth_maps(tiny):
     inst = list_instances(tiny, "train", "cars")[0]
-    for v in inst.views:
+    for v in inst.indices:
         d = load_view(inst.folder, v)
         cam = read_camera(inst.folder, v)
         est = dlt.camera_from_map(d["target"][NOCS_00], d["target"][MASK_00] > 0.5, K=cam["K"])
@@ -351,8 +351,8 @@ def test_pool_views_init_and_old_configs(tiny, tmp_path):
     base = dict(data=str(tiny), category="cars", width_px=32, height_px=24, width=0.125, epochs=1,
                 progress=False)
     insts = training_instances(TrainConfig(out="x", pool_views=2, **base))
-    assert insts and all(inst.views == [0, 1] for inst in insts)
-    assert all(len(inst.views) == 5 for inst in training_instances(TrainConfig(out="x", **base)))
+    assert insts and all(inst.indices == (0, 1) for inst in insts)
+    assert all(len(inst.indices) == 5 for inst in training_instances(TrainConfig(out="x", **base)))
     single = train(TrainConfig(out=str(tmp_path / "s"), pool_views=2, **base), echo=lambda *_: None)
     multi_cfg = TrainConfig(out=str(tmp_path / "m"), mode="multi", views=2, pool_views=2, pe="scaled",
                             alpha_init=0.0, init=str(tmp_path / "s"), **base)
@@ -392,7 +392,7 @@ def test_train_eval_predict_cli(tiny, tmp_path):
     images = tmp_path / "images"
     images.mkdir()
     inst = list_instances(tiny, "test", "cars")[0]
-    for v in inst.views[:3]:
+    for v in inst.indices[:3]:
         shutil.copy(inst.folder / f"frame_{v:08d}_Color_00.png", images / f"view{v}.png")
     for ckpt in (single, multi / "last.pt"):
         out = tmp_path / f"pred_{Path(ckpt).stem}"

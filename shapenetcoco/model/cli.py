@@ -112,7 +112,7 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
     if not found:
         _fail("train", f"DATA: no training instances of {category or 'any category'} in {data}")
     if wh is None:
-        first = load_view(found[0].folder, found[0].views[0])
+        first = load_view(found[0].folder, found[0].indices[0])
         wh = (first["rgb"].shape[2], first["rgb"].shape[1])
     if batch_size is None:
         batch_size = 2 if mode == "single" else 1

@@ -155,7 +155,7 @@ def evaluate(data: str | Path, checkpoints: list[str | Path], counts=COUNTS, spl
 
         it = tqdm(instances, desc="eval", unit="instance", leave=False, dynamic_ncols=True)
     for n, inst in enumerate(it):
-        views = inst.views
+        views = list(inst.indices)
         ks = [k for k in counts if k <= len(views)]
         ref = ch.prune(gt_points(inst.folder, views), max_points, seed)
         gt_row["per_instance"].append({"instance": inst.key, **{

@@ -197,8 +197,7 @@ def training_instances(cfg: TrainConfig):
     ``pool_views`` views where that is set."""
     instances = list_instances(cfg.data, "train", cfg.category)[:cfg.limit]
     if cfg.pool_views is not None:
-        for inst in instances:
-            inst.views = inst.views[:cfg.pool_views]
+        instances = [inst.subset(inst.indices[:cfg.pool_views]) for inst in instances]
     return instances
 
 
