@@ -300,13 +300,15 @@ def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
 
 
 @pytest.mark.blender
-def test_timeout_is_a_failure_not_a_hang(tmp_path, real_meshes):
+def test_timeout_is_a_failure_not_a_hang(tmp_path):
+    """The Blender phase of a procedural model (prepared in place, no helper) cannot fit in
+    --timeout 0.05: the worker is killed, the instance fails as timed out."""
     out = tmp_path / "out"
-    result = run_cli("generate", out, "--meshes", real_meshes / "children_chair", "--category", "chairs",
+    result = run_cli("generate", out, "--limit", "1", "--categories", "chairs", "--variant", "plain",
                      "--views", "1", "--timeout", "0.05", *SMALL)
     assert result.returncode == 1
     reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["reason"]
-    assert "timed out" in reason and "--timeout" in reason
+    assert "timed out after 0.05 s (--timeout); worker killed" in reason, reason
     assert not instances(out) and not (out / ".partial").exists()
 
 

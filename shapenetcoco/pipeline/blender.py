@@ -71,6 +71,7 @@ class WorkerProcess:
         self._jobs = None       # the binary stream job paths are written to
         self._answers = -1      # the fd answers are read from
         self._buffer = b""
+        self.last_exit: int | None = None  # the exit status of the worker that last ended (negative: a signal)
 
     def start(self) -> None:
         _note_for_tests("refused" if os.environ.get("SHAPENETCOCO_NO_BLENDER") else "start")
@@ -121,9 +122,13 @@ class WorkerProcess:
 
     def _await_ready(self) -> None:
         """Read the worker's first line: its ready message, or the reason it did not start."""
+        self.last_exit = None
         try:
             line = self._read_line(START_TIMEOUT)
         except RenderError as exc:
+            if self.last_exit is not None and self.last_exit < 0:  # killed from outside: a crash, not a bad install
+                raise RenderError(f"Blender worker crashed while starting (signal {-self.last_exit}); "
+                                  f"log: {self.log_path}") from None
             how = "it timed out" if "timed out" in str(exc) else str(exc).split(";")[0].lower()
             raise WorkerStartError(f"the Blender worker did not start: {last_line(self.log_path)} ({how}; log: "
                                    f"{self.log_path})") from None
@@ -170,13 +175,13 @@ class WorkerProcess:
             left = deadline - time.monotonic()
             if left <= 0:
                 self.kill()
-                raise RenderError(f"timed out after {timeout:.0f} s (--timeout); worker killed")
+                raise RenderError(f"timed out after {timeout:g} s (--timeout); worker killed")
             ready, _, _ = select.select([fd], [], [], min(left, 1.0))
             if not ready:
                 continue
             chunk = os.read(fd, 65536)
             if not chunk:
-                code = self.proc.wait()
+                code = self.last_exit = self.proc.wait()
                 self._drop()
                 reason = f"signal {-code}" if code < 0 else f"exit code {code}"
                 raise RenderError(f"Blender worker crashed ({reason}); last lines of {self.log_path}: "

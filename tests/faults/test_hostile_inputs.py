@@ -116,25 +116,26 @@ def test_bad_textures_dropped_with_warnings(hostile):
     assert "textured: absolute texture path" in run["result"].stderr
 
 
-@pytest.mark.blender
 def test_huge_mesh_is_bounded_by_timeout(tmp_path):
-    """A 3-million-face mesh: its Blender phase (start, import of a ~150 MB OBJ, BVH, render)
-    cannot fit in --timeout 1, so it fails as timed out and the worker is killed; the run ends."""
+    """A 1.2-million-face OBJ: reading and checking it (in the mesh-preparing helper, which
+    --timeout covers as it covers the Blender phase) cannot fit in --timeout 1, so it fails as
+    timed out, the helper is killed and the run ends; no Blender worker is needed for that."""
     folder = tmp_path / "meshes"
     folder.mkdir()
-    big = trimesh.creation.icosphere(subdivisions=7)  # 327,680 faces, repeated below
-    n = 3_000_000 // len(big.faces) + 1
-    verts = np.concatenate([big.vertices * (1 + 0.01 * i) for i in range(n)])
-    faces = np.concatenate([big.faces + i * len(big.vertices) for i in range(n)])
-    trimesh.Trimesh(verts, faces, process=False).export(str(folder / "huge.ply"))
+    rng = np.random.default_rng(0)
+    vertices = np.round(rng.random((600_000, 3)), 6)
+    faces = rng.integers(1, len(vertices) + 1, (1_200_000, 3))
+    with open(folder / "huge.obj", "w") as f:
+        np.savetxt(f, vertices, fmt="v %.6f %.6f %.6f")
+        np.savetxt(f, faces, fmt="f %d %d %d")
     out = tmp_path / "out"
     start = time.time()
-    result = run_cli("generate", out, "--meshes", folder, "--category", "chairs", "--views", "1",
-                     "--timeout", "1", "--memory-limit", "4000", *SMALL)
+    result = run_cli("generate", out, "--meshes", folder, "--category", "chairs", "--variant", "plain", "--views",
+                     "1", "--timeout", "1", "--memory-limit", "4000", *SMALL)
     assert result.returncode == 1, result.stderr
     assert not instances(out)
     reason = json.loads((out / "failures.jsonl").read_text().splitlines()[0])["reason"]
-    assert "timed out" in reason and "--timeout" in reason, reason
+    assert "timed out after 1 s (--timeout) preparing it" in reason, reason
     assert time.time() - start < 240
     assert not (out / ".partial").exists()
 
