@@ -317,7 +317,8 @@ def check_device(device: str) -> int:
 
 # Commands that live in their own modules; each module exposes ``command`` (a click
 # command or group) and keeps heavy imports (torch, ...) inside the command bodies.
-PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.dataset.merge", "shapenetcoco.model.cli")
+PLUGIN_COMMANDS = ("shapenetcoco.verify", "shapenetcoco.preview", "shapenetcoco.dataset.merge", "shapenetcoco.export.cli",
+                   "shapenetcoco.model.cli")
 
 
 def _register_plugins() -> None:

@@ -8,6 +8,7 @@ so the format lives in one place (README "Data format"; docs/design.md)::
       dataset.json                    FORMAT, generator, variant, seed, config, intrinsics, versions, counts, completion
       manifest.jsonl                  one ManifestRecord per finished instance
       failures.jsonl                  one line per instance that failed in the last run
+      README.md, contact_sheet.png    the dataset card (dataset/card.py) and its picture
       splits/{train,val,test}.txt     instance keys, one per line
       sources/<synset>/<model_id>/    meshes the dataset carries (embedded default)
       jobs/<synset>/<model_id>.json   the job each instance was rendered from
@@ -72,8 +73,10 @@ PARTIAL_DIR = ".partial"  # instances being built; never listed
 #: Written into OUT/.partial when a run makes it: the record that lets a later run remove it.
 PARTIAL_MARK = ".shapenetcoco-partial"
 LOGS_DIR = ".logs"
+CARD = "README.md"  # the dataset card (dataset/card.py)
+CONTACT_SHEET = "contact_sheet.png"  # the picture the card shows
 FOLDERS = (*SPLITS, SPLITS_DIR, SOURCES_DIR, JOBS_DIR, PARTIAL_DIR, LOGS_DIR)
-FILES = (DATASET_JSON, MANIFEST, FAILURES, LOCK)
+FILES = (DATASET_JSON, MANIFEST, FAILURES, LOCK, CARD, CONTACT_SHEET)
 INSTANCE_DIR = "<split>/<synset>/<model_id>/"  # instance_rel(split, key), as a pattern
 
 #: What OUT holds, in the order docs/format.md shows it.
@@ -84,6 +87,13 @@ OUT_ENTRIES = (
              "instance key when a run ends; an instance is listed only once all its files are in place"),
     OutEntry(FAILURES, "one JSON object per line (FAILURE_KEYS), one per instance that failed in the last "
              "run; empty when none did"),
+    OutEntry(CARD, "the dataset card, a Hugging Face dataset card: YAML front matter (licence, size category, "
+             "task categories, configs), the counts by split and category, the image size and camera, how the "
+             "data was made (an equivalent command, the seed, the versions), the sources and their licences, the "
+             "object-coverage histogram, the contact sheet and how to load the data; rewritten with the index "
+             "when a run or merge ends, no times or paths of the machine in it; verify checks its counts"),
+    OutEntry(CONTACT_SHEET, "the card's picture: view 0 of up to 8 instances (round robin over the categories), "
+             "RGB | NOCS 00 | X-NOCS 01 | peeled colour, one row each"),
     OutEntry(f"{SPLITS_DIR}/{{{','.join(SPLITS)}}}.txt", 'the instance keys "<synset>/<model_id>" of each split, '
              "sorted, one per line; the splits are disjoint"),
     OutEntry(f"{SOURCES_DIR}/<synset>/<model_id>/", "the meshes the dataset carries (the embedded default: the "

@@ -7,7 +7,8 @@ its index (the sorted manifest, the split lists, the counts).
 - ``dataset.json``'s config must match to resume (:func:`check_or_write_dataset`);
 - what a killed run installed before its manifest line is swept (:func:`sweep_unlisted`),
   only when it holds nothing but what a build writes;
-- :func:`write_index` writes what ``generate`` and ``merge`` leave beside the instances.
+- :func:`write_index` writes what ``generate`` and ``merge`` leave beside the instances (the
+  dataset card included: ``card.py``).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import shutil
 from pathlib import Path
 
 from ..errors import UserError
-from . import contract
+from . import card, contract
 from . import manifest as mf
 from .jsonfile import JsonFileError, read_json
 
@@ -197,3 +198,4 @@ def write_index(out: Path, records: list[dict], dataset: dict) -> None:
         mf.write_atomic(out / contract.FAILURES, "")
     mf.write_atomic(out / contract.DATASET_JSON, json.dumps(dict(dataset, counts=counts), indent=1,
                                                             sort_keys=True) + "\n")
+    card.write_card(out, records, dict(dataset, counts=counts))  # README.md and its contact sheet

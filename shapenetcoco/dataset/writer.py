@@ -364,9 +364,59 @@ class OutputFolder:
         except OSError as exc:
             raise write_failure(self.arg, self.path / name, exc) from None
 
+    @contextlib.contextmanager
+    def stream(self, name: str):
+        """Write ``.partial/<name>`` as it is made: yields a new binary file (never an existing one,
+        never through a link) to write into; on leaving it is flushed, fsynced and closed. A
+        failed write is one line (:func:`write_failure`)."""
+        if name in (self.mark, PARTIAL) or "/" in name or name in ("", ".", ".."):
+            raise ValueError(f"not a file name this writer stages: {name!r}")
+        tmp = self.partial / name
+        try:
+            fd = _create(tmp)
+        except OSError as exc:
+            raise write_failure(self.arg, self.path / name, exc) from None
+        self._staged.add(name)
+        f = os.fdopen(fd, "wb")
+        try:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        except OSError as exc:
+            raise write_failure(self.arg, self.path / name, exc) from None
+        finally:
+            with contextlib.suppress(OSError):
+                f.close()
+
+    def staged_path(self, name: str) -> Path:
+        """Where the staged ``name`` lies until it is installed."""
+        return self.partial / name
+
+    def install_at(self, name: str, rel: str) -> None:
+        """Rename the staged ``name`` to ``<folder>/<rel>`` (a relative POSIX path), making the
+        folders on the way; a link or a file where a folder must be is refused, never followed."""
+        parts = rel.split("/")
+        if any(p in ("", ".", "..") for p in parts) or "\x00" in rel or parts[0] in (self.mark, PARTIAL):
+            raise ValueError(f"not a path this writer installs: {rel!r}")
+        folder = self.path
+        for part in parts[:-1]:
+            folder = folder / part
+            st = _lstat(folder)
+            if st is None:
+                try:
+                    os.mkdir(folder)
+                except OSError as exc:
+                    raise write_failure(self.arg, folder, exc) from None
+            elif not stat.S_ISDIR(st.st_mode):
+                raise OutputError(f"{self.arg}: {folder} {describe_mode(st.st_mode)} where {self.command} "
+                                  "makes a folder; move it away and run the same command again")
+        self._rename(name, folder / parts[-1])
+
     def install(self, name: str) -> None:
         """Rename the staged ``name`` into the folder, replacing a file (or a link itself) there."""
-        target = self.path / name
+        self._rename(name, self.path / name)
+
+    def _rename(self, name: str, target: Path) -> None:
         st = _lstat(target)
         if st is not None and stat.S_ISDIR(st.st_mode):
             raise OutputError(f"{self.arg}: {target} is a folder where {self.command} writes a file; "
@@ -379,8 +429,10 @@ class OutputFolder:
         self._installed = True
 
     def discard(self, name: str) -> None:
-        """Remove the installed file ``name`` (a record about to be rewritten), never what a link
-        points to; nothing when it is absent."""
+        """Remove the installed file ``name`` (a record about to be rewritten; a relative POSIX
+        path), never what a link points to; nothing when it is absent."""
+        if any(p in ("", ".", "..") for p in name.split("/")):
+            raise ValueError(f"not a path this writer removes: {name!r}")
         target = self.path / name
         st = _lstat(target)
         if st is None:

@@ -93,11 +93,11 @@ def list_instances(root: str | Path, split: str, category: str | None = None) ->
     """The listed instances (``shapenetcoco.open_dataset``) of ``split`` and of one category (as
     :func:`resolve_synset` finds it in ``root``) or all, sorted by key. FileNotFoundError for a
     folder that is not a dataset."""
+    synset = resolve_synset(category, root)
     try:
         data = open_dataset(root)
     except DatasetError as exc:
         raise FileNotFoundError(f"{exc} (not a dataset folder?)") from None
-    synset = resolve_synset(category, root)
     return [inst for inst in data.instances(split) if synset is None or inst.synset == synset]
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from ..dataset.jsonfile import parse_json
 from ..sources import catalog
-from ..dataset import contract
+from ..dataset import card, contract
 from .report import Report
 
 UNSAFE = "_verify_unsafe"  # set on a manifest record that names paths outside the dataset
@@ -141,6 +141,7 @@ def check_structure(out: Path, meta: dict | None, records: list[dict], report: R
     check_categories(meta, records, report)
     check_counts(meta, records, report)
     check_completion(meta, report)
+    check_card(out, records, report)
 
 
 def check_counts(meta: dict | None, records: list[dict], report: Report) -> None:
@@ -156,6 +157,43 @@ def check_counts(meta: dict | None, records: list[dict], report: Report) -> None
     for field, value in listed.items():
         if value is not None and field in counts and counts[field] != value:
             report.add("dataset.json", "record", f"counts.{field} is {counts[field]!r} but the manifest lists {value!r}")
+
+
+def check_card(out: Path, records: list[dict], report: Report) -> None:
+    """``OUT/README.md``, the dataset card (dataset/card.py), against the manifest: its counts table
+    (instances and views per split and category, and in all) and its size category; its contact
+    sheet must be there. No card (a dataset made before cards) is a note."""
+    path = Path(out) / contract.CARD
+    if not path.exists() and not path.is_symlink():
+        report.note(contract.CARD, "card", "no dataset card (made by an earlier version?): the next generate or "
+                                           "merge run on this dataset writes it")
+        return
+    try:
+        text = read_regular(path).decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        report.add(contract.CARD, "card", f"cannot be read as the dataset card: {exc}")
+        return
+    if any(r.get(UNSAFE) for r in records):
+        report.skip("card", "a manifest line could not be read safely")
+        return
+
+    def said(pair) -> str:
+        return "nothing" if pair is None else f"{pair[0]} instance(s), {pair[1]} view(s)"
+
+    rows, total, size = card.read_counts(text)
+    listed = card.counts(records)
+    for key in sorted(set(rows) | set(listed)):
+        if rows.get(key) != listed.get(key):
+            report.add(contract.CARD, "card", f"{key[0]} {key[1]} ({key[2]}): the card says {said(rows.get(key))} "
+                       f"but the manifest lists {said(listed.get(key))}; generate or merge rewrites it")
+    views = sum(int(r["views"]) for r in records)
+    if total != [len(records), views]:
+        report.add(contract.CARD, "card", f"in all: the card says {said(total)} but the manifest lists "
+                   f"{said([len(records), views])}")
+    if size != card.size_category(views):
+        report.add(contract.CARD, "card", f"size category {size!r}, but {views} views are {card.size_category(views)!r}")
+    if records and not (Path(out) / contract.CONTACT_SHEET).is_file():
+        report.add(contract.CONTACT_SHEET, "card", "missing (the card shows it)")
 
 
 def check_completion(meta: dict | None, report: Report) -> None:
