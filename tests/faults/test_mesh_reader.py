@@ -100,7 +100,7 @@ def test_non_planar_polygons_get_one_split_for_every_reader(tmp_path, corners):
     split, the same in the canonical OBJ and in verify's reader, made in linear time."""
     angle = np.linspace(0, 2 * np.pi, corners, endpoint=False)
     z = np.where(np.arange(corners) % 2 == 0, 0.0, 0.3)
-    lines = [f"v {np.cos(a)!r} {np.sin(a)!r} {h!r}" for a, h in zip(angle, z)]
+    lines = [f"v {float(np.cos(a))!r} {float(np.sin(a))!r} {float(h)!r}" for a, h in zip(angle, z)]
     lines.append("f " + " ".join(map(str, range(1, corners + 1))))
     (tmp_path / "crown.obj").write_text("\n".join(lines) + "\n")
     start = time.perf_counter()
