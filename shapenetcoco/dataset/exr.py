@@ -8,6 +8,7 @@ prefix is dropped.
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -27,11 +28,15 @@ class ExrError(UserError, ValueError):
     """An EXR file that cannot be read or lacks a channel."""
 
 
-def read_channels(path: str | os.PathLike, strip_prefix: str = "ViewLayer.") -> dict[str, np.ndarray]:
-    """All channels of an EXR as ``name -> (H, W) float32``; interleaved RGB(A) parts are split."""
+def read_channels(path: str | os.PathLike, strip_prefix: str = "ViewLayer.", *,
+                  data: bytes | None = None) -> dict[str, np.ndarray]:
+    """All channels of an EXR as ``name -> (H, W) float32``; interleaved RGB(A) parts are split.
+
+    ``data``: the file's bytes, already read (decoded from memory; ``path`` names it in errors)."""
     out: dict[str, np.ndarray] = {}
     try:
-        with OpenEXR.File(str(path), separate_channels=True) as f:
+        source = str(path) if data is None else io.BytesIO(data)
+        with OpenEXR.File(source, separate_channels=True) as f:
             for part in f.parts:
                 for name, channel in part.channels.items():
                     key = name[len(strip_prefix):] if strip_prefix and name.startswith(strip_prefix) else name

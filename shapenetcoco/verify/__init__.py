@@ -43,8 +43,10 @@ import click
 import numpy as np
 
 from ..dataset import contract, writer
-from .instance import check_instance
+from .background import BACKGROUND_PIXELS
+from .instance import FILES, FULL, Scope, check_instance
 from .report import InstanceResult, Note, Problem, Report, Skip, Tolerances
+from .sample import HASHES, SKIP, SampleError, auto_workers, choose, parse_pixels, parse_sample, parse_workers
 from .structure import UNSAFE, check_structure, generation_in_progress, read_dataset
 
 __all__ = ["verify", "command", "Report", "Problem", "Note", "Skip", "InstanceResult", "Tolerances"]
@@ -62,15 +64,26 @@ def reading_record(record: dict) -> dict:
 
 def _check_one(args):
     """One instance's checks."""
-    out, record, meta, quick, tol, mesh_root = args
-    return check_instance(out, reading_record(record), meta, quick, tol, mesh_root)
+    out, record, meta, quick, tol, mesh_root, scope = args
+    return check_instance(out, reading_record(record), meta, quick, tol, mesh_root, scope)
 
 
-def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = True,
-           *, tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False) -> Report:
-    """Check dataset ``out``; ``strict``: notes and skipped checks fail the report too."""
+def verify(out: Path, quick: bool = False, workers: int | None = 1, progress: bool = True,
+           *, tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False,
+           sample: int | float | None = None, seed: int = 0, unsampled: str = HASHES,
+           background_pixels: int | None = BACKGROUND_PIXELS) -> Report:
+    """Check dataset ``out``; ``strict``: notes and skipped checks fail the report too.
+
+    ``workers`` None: one process per usable core (``sample.auto_workers``). ``sample``: check
+    that many instances (a fraction: that share) in full, chosen with ``seed``; the others get
+    the structure, hash and record checks (``unsampled`` HASHES) or none (SKIP), and are named
+    as not checked. ``background_pixels``: seeded pixels of a panorama background compared per
+    view (None: every pixel; ``verify/background.py``)."""
+    import time
+
     from tqdm import tqdm
 
+    start = time.perf_counter()
     report = Report(strict=strict)
     report.in_progress = generation_in_progress(out)
     meta, records = read_dataset(out, report)
@@ -83,10 +96,21 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
     if quick and records:
         report.skip("geometry", "--quick")
     # a record naming paths outside OUT is one structure problem already (read_dataset)
-    tasks = [(out, r, meta or {}, quick, tol, mesh_root) for r in records if not r.get(UNSAFE)]
+    safe = [r for r in records if not r.get(UNSAFE)]
+    report.sample = choose([contract.record_key(r) for r in safe], sample, seed, unsampled)
+    report.background_pixels = background_pixels
+    tasks, left_out = [], []
+    for r in safe:
+        chosen = contract.record_key(r) in report.sample.chosen
+        if not chosen and unsampled == SKIP:
+            left_out.append(r)
+            continue
+        scope = Scope(FULL if chosen else FILES, background_pixels, seed)
+        tasks.append((out, r, meta or {}, quick, tol, mesh_root, scope))
+    report.workers = workers = auto_workers(len(tasks)) if workers is None else workers
     bar = tqdm(total=len(tasks), unit="inst", desc="verify", disable=not progress, file=sys.stderr)
     if workers > 1 and len(tasks) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
             for result in pool.map(_check_one, tasks):
                 report.instances.append(result)
                 bar.update(1)
@@ -95,6 +119,16 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
             report.instances.append(_check_one(task))
             bar.update(1)
     bar.close()
+    given = report.sample.given() if report.sample.active else ""
+    for task, result in zip(tasks, report.instances):
+        if task[-1].what == FILES:
+            views = "content and camera" if quick else "content, camera and geometry"
+            result.skip(views, f"not in {given}: structure, hashes and record checked")
+    for r in left_out:
+        result = InstanceResult(contract.record_key(r))
+        result.skip("every instance check", f"left out: {given} --unsampled skip")
+        report.instances.append(result)
+    report.seconds = time.perf_counter() - start
     return report
 
 
@@ -103,7 +137,21 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
 @click.option("--quick", is_flag=True, help="Structure and content only (no geometry).")
 @click.option("--json", "json_path", type=click.Path(path_type=Path), callback=writer.file_option,
               help="Write a machine-readable report (its folder must exist; a file there is replaced whole).")
-@click.option("--workers", type=int, default=1, show_default=True, help="Processes checking instances.")
+@click.option("--workers", "workers_text", default="auto", show_default=True,
+              help="Processes checking instances: a number, or auto (one per usable core, at most one per "
+                   "instance).")
+@click.option("--sample", "sample_text", metavar="N|FRACTION",
+              help="Check a seeded subset of the instances in full: N of them, or a fraction (0.05, 5%); "
+                   "the others as --unsampled says. The summary and --json name the sample.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of --sample and of the background check's pixels.")
+@click.option("--unsampled", type=click.Choice([HASHES, SKIP]), default=None,
+              help="With --sample: the other instances get the structure, hash and record checks (hashes, "
+                   "the default) or none (skip); either way they are named as not checked.")
+@click.option("--background-pixels", "pixels_text", default=str(BACKGROUND_PIXELS), show_default=True,
+              metavar="N|all", help="Pixels of each view compared with a panorama background, seeded; where "
+                                    "one differs the view is compared at every pixel (docs/accuracy.md, "
+                                    "\"Sampled checks\"). all: every pixel of every view.")
 @click.option("--meshes", "mesh_root", type=click.Path(path_type=Path),
               help="Folder of the source meshes when they moved: DIR/<synset>/<model_id>/model.obj "
                    "(ShapeNet), DIR/<model_id>/model.obj, DIR/<model_id>.<ext>, ... (docs/accuracy.md, \"Meshes for the Chamfer check\").")
@@ -112,7 +160,8 @@ def verify(out: Path, quick: bool = False, workers: int = 1, progress: bool = Tr
                    "(docs/accuracy.md, \"Verify tolerances\").")
 @click.option("--strict", is_flag=True, help="Notes and checks that could not run fail too.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_progress):
+def command(out, quick, json_path, workers_text, sample_text, seed, unsampled, pixels_text, mesh_root, chamfer_max,
+            strict, no_progress):
     """Check that dataset OUT is intact and geometrically right (exit 0 ok, 1 failed, 2 usage)."""
     if not out.exists() and not out.is_symlink():
         usage_error(f"OUT: {out} does not exist")
@@ -128,15 +177,23 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
             writer.check_apart("--json", json_path, [("the dataset", out)])
         except writer.OutputError as exc:
             usage_error(str(exc))
-    if workers < 1:
-        usage_error("--workers: must be >= 1")
+    for option, parse, text in (("--workers", parse_workers, workers_text), ("--sample", parse_sample, sample_text),
+                                ("--background-pixels", parse_pixels, pixels_text)):
+        try:
+            parse(text)
+        except SampleError as exc:
+            usage_error(f"{option}: {exc}")
+    if unsampled is not None and sample_text is None:
+        usage_error("--unsampled: only with --sample")
     if not (chamfer_max > 0 and math.isfinite(chamfer_max)):
         usage_error("--chamfer-max: must be a positive number")
     if mesh_root is not None and not mesh_root.is_dir():
         usage_error(f"--meshes: {mesh_root} is not a folder")
     tol = Tolerances(chamfer_to_mesh_x100=chamfer_max)
-    report = verify(out, quick=quick, workers=workers, progress=not no_progress, tol=tol,
-                    mesh_root=str(mesh_root) if mesh_root else None, strict=strict)
+    report = verify(out, quick=quick, workers=parse_workers(workers_text), progress=not no_progress, tol=tol,
+                    mesh_root=str(mesh_root) if mesh_root else None, strict=strict,
+                    sample=parse_sample(sample_text), seed=seed, unsampled=unsampled or HASHES,
+                    background_pixels=parse_pixels(pixels_text))
     if json_path:
         writer.write_file(json_path, json.dumps(report.to_json(), indent=1, default=float), "--json")
     if report.in_progress:
@@ -162,6 +219,14 @@ def command(out, quick, json_path, workers, mesh_root, chamfer_max, strict, no_p
                    if r.stats.get("chamfer_to_mesh_x100") is not None]
         if to_mesh:
             summary += f" (one-way to the mesh surface: max {max(to_mesh):.3g})"
+    if report.sample is not None and report.sample.active:
+        rest = report.sample.total - len(report.sample.chosen)
+        summary += (f"; sampled {len(report.sample.chosen)} of {report.sample.total} instances "
+                    f"({report.sample.given()}), the other {rest} "
+                    + ("left out" if report.sample.unsampled == SKIP else "for structure, hashes and record only"))
+    covered = report.coverage_text()
+    if covered:
+        summary += "; " + "; ".join(covered)
     skipped = report.not_checked_text()
     if skipped:
         summary += "; not checked: " + "; ".join(skipped)

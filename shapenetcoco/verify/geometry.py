@@ -22,10 +22,10 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
             continue
         pixels = projection.pixel_grid(mask)
         for layer in (0, 1):
-            points = projection.nocs_to_world(v["nocs"][layer][mask], v["centre"], v["diag"])
+            points = projection.nocs_to_world(v["points"][layer], v["centre"], v["diag"])
             uv, z = projection.project(points, v["K"], v["w2c"])
             err = np.linalg.norm(uv - pixels, axis=1)
-            derr = np.abs(z - v["depth"][layer][mask]) / v["diag"]
+            derr = np.abs(z - v["depths"][layer]) / v["diag"]
             p99, mx, dp99 = np.percentile(err, 99), err.max(), np.percentile(derr, 99)
             worst_rep, worst_depth = max(worst_rep, p99), max(worst_depth, dp99)
             if p99 > tol.reprojection_px_p99 or mx > tol.reprojection_px_max:
@@ -34,7 +34,7 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
             if dp99 > tol.depth_rel_p99:
                 problem(v["exr"], "geometry", f"layer 0{layer} depth disagrees with the NOCS points seen by "
                         f"the camera of {v['pose']} (p99 {dp99:.3g} diagonals)")
-        points = projection.nocs_to_world(v["nocs"][0][mask], v["centre"], v["diag"])
+        points = projection.nocs_to_world(v["points"][0], v["centre"], v["diag"])
         reason = dlt_degenerate(points, v["diag"], tol)
         if reason is None:
             pick = rng.choice(len(points), size=min(len(points), 4000), replace=False)
@@ -60,10 +60,10 @@ def check_geometry(views: list[dict], rel, tol: Tolerances, problem, stats: dict
     for v in views:
         if not v["mask"].any():
             continue
-        points = projection.nocs_to_world(v["nocs"][0][v["mask"]], v["centre"], v["diag"])
+        points = projection.nocs_to_world(v["points"][0], v["centre"], v["diag"])
         pick = rng.choice(len(points), size=min(len(points), 2000), replace=False)
         points = points[pick]
-        footprint = v["depth"][0][v["mask"]][pick] / v["K"][0, 0]  # pixel size at the point in view v
+        footprint = v["depths"][0][pick] / v["K"][0, 0]  # pixel size at the point in view v
         for other in views:
             if other is v or not other["mask"].any():
                 continue
@@ -118,8 +118,6 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
     object on a smooth 5x5 patch are judged: a thin part can fall between
     pixel-centre rays, and a grazing surface changes depth fast across a pixel.
     """
-    from scipy import ndimage
-
     H, W = other["mask"].shape
     uv, z = projection.project(points, other["K"], other["w2c"])
     u, v = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
@@ -127,9 +125,11 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
     inside = (u >= 1) & (u < W - 1) & (v >= 1) & (v < H - 1) & (z > 0) & finer
     if inside.sum() < 20:
         return None
-    depth = other["depth"][0]
-    nearest = ndimage.minimum_filter(np.where(other["mask"], depth, np.inf), size=5)[v[inside], u[inside]]
-    farthest = ndimage.maximum_filter(np.where(other["mask"], depth, -np.inf), size=5)[v[inside], u[inside]]
+    if "near_far" not in other:  # once per view, whichever view's points it judges
+        other["near_far"] = near_far(other["depth0"], other["mask"])
+    near, far = other["near_far"]
+    nearest = near[v[inside], u[inside]].astype(np.float64)
+    farthest = far[v[inside], u[inside]].astype(np.float64)
     # judge where ``other`` sees the object on a smooth patch: near silhouettes, depth steps and
     # grazing surfaces a pixel's depth says little about a point a fraction of a pixel away
     seen = np.isfinite(nearest) & (farthest - nearest < tol.cross_view_smooth * other["diag"])
@@ -137,6 +137,31 @@ def cross_view_disagreement(points: np.ndarray, footprint: np.ndarray, other: di
         return None
     front = z[inside][seen] < nearest[seen] - tol.cross_view_depth * other["diag"]
     return float(front.mean())
+
+
+def near_far(depth: np.ndarray, mask: np.ndarray, size: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest and farthest first-hit depth in each pixel's ``size`` x ``size`` neighbourhood
+    (+inf and -inf where it holds no object pixel): ``scipy.ndimage`` minimum and maximum filters
+    of the masked depth, computed on the mask's bounding box grown by the filter's reach (the
+    same values: farther out every neighbourhood is empty)."""
+    from scipy import ndimage
+
+    near = np.full(mask.shape, np.inf, dtype=depth.dtype)
+    far = np.full(mask.shape, -np.inf, dtype=depth.dtype)
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if rows.size:
+        reach = size // 2
+        r0, r1 = max(rows[0] - reach, 0), min(rows[-1] + reach + 1, mask.shape[0])
+        c0, c1 = max(cols[0] - reach, 0), min(cols[-1] + reach + 1, mask.shape[1])
+        # the bounding box plus two reaches: the filters' borders (mode "reflect") then see only
+        # empty pixels, as they do in the whole image
+        R0, R1 = max(r0 - reach, 0), min(r1 + reach, mask.shape[0])
+        C0, C1 = max(c0 - reach, 0), min(c1 + reach, mask.shape[1])
+        m, d = mask[R0:R1, C0:C1], depth[R0:R1, C0:C1]
+        sub = (slice(r0 - R0, r1 - R0), slice(c0 - C0, c1 - C0))
+        near[r0:r1, c0:c1] = ndimage.minimum_filter(np.where(m, d, np.inf), size=size)[sub]
+        far[r0:r1, c0:c1] = ndimage.maximum_filter(np.where(m, d, -np.inf), size=size)[sub]
+    return near, far
 
 
 CHAMFER = "Chamfer to the mesh"  # the skip's name in the summary line
@@ -166,7 +191,7 @@ def check_against_mesh(out, record, views, rel, tol: Tolerances, problem, stats,
         stats["chamfer_x100"] = stats["chamfer_to_mesh_x100"] = None
         record_skip(stats, CHAMFER, mesh.reason)
         return
-    union = np.concatenate([v["nocs"][layer][v["mask"]] for v in views for layer in (0, 1)])
+    union = np.concatenate([v["points"][layer] for v in views for layer in (0, 1)])
     if not len(union):
         stats["chamfer_x100"] = stats["chamfer_to_mesh_x100"] = None
         record_skip(stats, CHAMFER, "no object pixel in any view")

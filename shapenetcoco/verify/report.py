@@ -81,6 +81,7 @@ class InstanceResult:
     problems: list = field(default_factory=list)
     stats: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    hashed: dict = field(default_factory=dict)  # files.Hasher.as_dict(): files, bytes, seconds
 
     def skip(self, check: str, reason: str) -> None:
         """``check`` did not run on this instance, because ``reason``."""
@@ -105,6 +106,10 @@ class Report:
         self.instances: list[InstanceResult] = []
         self.in_progress: str | None = None
         self.strict = strict
+        self.sample = None  # sample.Sample: the instances checked in full
+        self.background_pixels: int | None = None  # seeded pixels of a panorama background per view
+        self.workers = 1
+        self.seconds = 0.0
 
     def add(self, path, check, message):
         self.problems.append(Problem(str(path), check, message))
@@ -146,8 +151,44 @@ class Report:
             lines.append(f"{s.check}{scope} ({s.reason})")
         return lines
 
+    def hashes(self) -> dict:
+        """Files, bytes and seconds (reading and hashing, summed over the processes) hashed by
+        the instance checks, and bytes per second of one process."""
+        files = sum(r.hashed.get("files", 0) for r in self.instances)
+        size = sum(r.hashed.get("bytes", 0) for r in self.instances)
+        seconds = sum(r.hashed.get("seconds", 0.0) for r in self.instances)
+        return {"files": files, "bytes": size, "seconds": seconds,
+                "bytes_per_second": size / seconds if seconds > 0 else None}
+
+    def background_views(self) -> dict:
+        """Views whose Color_00 was compared with a photo or panorama background on sampled
+        pixels (``"sampled"``) and at every pixel (``"every_pixel"``)."""
+        counts = {"sampled": 0, "every_pixel": 0}
+        for r in self.instances:
+            for k in counts:
+                counts[k] += (r.stats.get("background") or {}).get(k, 0)
+        return counts
+
+    def coverage_text(self) -> list[str]:
+        """What the checks covered where they do not cover everything: the seeded pixels of
+        the background check, the hash throughput."""
+        lines = []
+        views = self.background_views()
+        if views["sampled"]:
+            full = f", every pixel of {views['every_pixel']}" if views["every_pixel"] else ""
+            lines.append(f"Color_00 against the background at {self.background_pixels} seeded pixels in "
+                         f"{views['sampled']} views{full} (--background-pixels all: every pixel)")
+        h = self.hashes()
+        if h["files"]:
+            rate = f" at {h['bytes_per_second'] / 1e6:.0f} MB/s per process" if h["bytes_per_second"] else ""
+            lines.append(f"hashed {h['files']} files, {h['bytes'] / 1e6:.1f} MB{rate}")
+        return lines
+
     def to_json(self) -> dict:
         return {"ok": self.ok, "strict": self.strict, "in_progress": self.in_progress,
+                "sample": self.sample.to_json() if self.sample is not None else None,
+                "background_pixels": self.background_pixels, "background_views": self.background_views(),
+                "hashes": self.hashes(), "workers": self.workers, "seconds": self.seconds,
                 "problems": [asdict(p) for p in self.all_problems()],
                 "notes": [asdict(n) for n in self.all_notes()],
                 # "all": skipped for the whole dataset (--quick); else the instances it was skipped for
