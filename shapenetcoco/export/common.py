@@ -20,7 +20,6 @@ import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import quote
 
 import numpy as np
 
@@ -97,7 +96,12 @@ def sample_key(view: View) -> str:
     the synset and model id outside ``A-Z a-z 0-9 _ -`` percent-encoded (UTF-8), so a key holds
     no dot (webdataset splits a file name at its first dot) and reads back with ``unquote``."""
     inst = view.instance
-    return f"{quote(inst.synset, safe='_-')}/{quote(inst.model_id, safe='_-')}/{view.index:08d}"
+    return f"{_spell(inst.synset)}/{_spell(inst.model_id)}/{view.index:08d}"
+
+
+def _spell(text: str) -> str:
+    return "".join(c if c.isascii() and (c.isalnum() or c in "_-") else "".join(f"%{b:02X}" for b in c.encode())
+                   for c in text)
 
 
 def views_in_order(dataset: Dataset, split: str, shuffle: int | None) -> list[tuple[Instance, int]]:
@@ -188,6 +192,7 @@ class Destination:
 
     def check(self) -> None:
         """Before any work: OutputError (one line) when DEST cannot be used."""
+        writer.check_apart(self.folder.arg, self.path, self.folder.inputs)  # OUT itself is said as such
         state = self.folder.check()
         if state == "ours" and (self.path / RECORD).exists():
             try:
