@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
-BEFORE_REV = "e20fab6"  # the last commit before the verify speed work (issue 29)
+BEFORE_REV = "4cfe258"  # main before the verify speed work (issue 29)
 
 # Runs in the revision's folder: times the import and the verify() call of that revision.
 DRIVER = r"""

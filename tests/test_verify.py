@@ -594,3 +594,228 @@ def test_background_check_near_thin_geometry():
     blob[2:8, 30:38] = 40
     failed, _ = run(blob, Mesh(True))
     assert len(failed) == 1 and "where no geometry of the mesh reaches" in failed[0]
+
+
+# ---------------------------------------------------------------- what a run covers: sampled checks, --sample
+
+def summary_of(result) -> str:
+    return result.stdout.strip().splitlines()[-1]
+
+
+def sampled_pixels(out: Path, record: dict, index: int, color: np.ndarray, pixels: int = 4096, seed: int = 0):
+    """The flat indices of the pixels the background check samples in view ``index`` (as
+    ``verify/background.py`` picks them) and the pixels it judges (far from the mask)."""
+    from shapenetcoco.verify.background import dilate, sample_rng
+    from shapenetcoco.verify.report import Tolerances
+
+    folder = out / record["split"] / record["synset"] / record["model_id"]
+    mask = read_channels(folder / f"frame_{index:08d}_Layers.exr")["mask_00.Y"] > 0.5
+    far = ~dilate(mask, Tolerances().background_halo_px)
+    judged = np.flatnonzero(far)
+    rng = sample_rng(seed, f"{record['synset']}/{record['model_id']}", index)
+    return judged[rng.choice(judged.size, size=pixels, replace=False)], judged, mask
+
+
+def test_sampled_background_is_named(clean, tmp_path):
+    """The panorama background is compared at seeded pixels, and the summary and --json say so."""
+    report = tmp_path / "r.json"
+    result = run_cli("verify", clean, "--quick", "--json", report, "--no-progress")
+    assert result.returncode == 0, result.stdout + result.stderr
+    data = json.loads(report.read_text())
+    assert data["background_pixels"] == 4096 and data["background_views"]["sampled"] >= 1, data["background_views"]
+    assert "Color_00 against the background at 4096 seeded pixels in " in summary_of(result)
+    assert data["hashes"]["files"] > 0 and data["hashes"]["bytes"] > 0 and data["hashes"]["bytes_per_second"] > 0
+    assert f"hashed {data['hashes']['files']} files" in summary_of(result)
+    every = run_cli("verify", clean, "--quick", "--background-pixels", "all", "--json", report, "--no-progress")
+    assert every.returncode == 0 and "seeded pixels" not in summary_of(every), every.stdout
+    assert json.loads(report.read_text())["background_views"]["sampled"] == 0
+
+
+@pytest.mark.parametrize("resigned", [False, True], ids=["as-is", "checksums-rewritten"])
+def test_background_changed_off_the_sampled_pixels(clean, tmp_path, resigned):
+    """Color_00's background changed on 1.5 % of the judged pixels, none of them sampled: the hash
+    check catches it; with the checksums rewritten it is the price of sampling (docs/accuracy.md,
+    "Sampled checks"): the run passes saying what it sampled, and --background-pixels all or
+    another --seed catches it."""
+    out = tmp_path / "ds"
+    shutil.copytree(clean, out)
+    record, folder = first_instance(out)
+    path = folder / "frame_00000001_Color_00.png"
+    color = np.asarray(Image.open(path).convert("RGB")).copy()
+    pick, judged, mask = sampled_pixels(out, record, 1, color)
+    rows, cols = np.nonzero(mask)
+    H, W = mask.shape
+    r, c = np.divmod(judged, W)
+    away = (r < rows.min() - 12) | (r > rows.max() + 12) | (c < cols.min() - 12) | (c > cols.max() + 12)
+    candidates = np.setdiff1d(judged[away], pick)
+    changed = np.random.default_rng(3).choice(candidates, size=int(0.015 * judged.size), replace=False)
+    flat = color.reshape(-1, 3)
+    flat[changed] = (flat[changed].astype(int) + 128) % 256  # 128 levels from the background
+    Image.fromarray(color).save(path)
+    if resigned:
+        resign(out)
+    result = run_cli("verify", out, "--quick", "--no-progress")
+    if not resigned:
+        assert result.returncode == 1 and f"FAIL structure: {path.relative_to(out)}: " in result.stdout, \
+            result.stdout  # its size or sha256 differs from the manifest
+        return
+    assert result.returncode == 0, result.stdout
+    assert "at 4096 seeded pixels" in summary_of(result)
+    for args in (["--background-pixels", "all"], ["--seed", "1"]):
+        caught = run_cli("verify", out, "--quick", "--no-progress", *args)
+        assert caught.returncode == 1, (args, caught.stdout)
+        assert f"FAIL content: {path.relative_to(out)}: differs from the recorded background" in caught.stdout
+
+
+def test_background_changed_on_a_sampled_pixel_is_judged_in_full(clean, tmp_path):
+    """A sampled pixel that differs sends the view to the full check: its message and figures are
+    those of a check of every pixel."""
+    out = tmp_path / "ds"
+    shutil.copytree(clean, out)
+    flipped_color(out, first_instance(out)[1])
+    resign(out)
+    runs = [run_cli("verify", out, "--quick", "--no-progress", *args) for args in ([], ["--background-pixels", "all"])]
+    lines = [[l for l in r.stdout.splitlines() if l.startswith("FAIL ") and "Color_00" in l] for r in runs]
+    assert all(r.returncode == 1 for r in runs) and lines[0] == lines[1] and len(lines[0]) == 1, lines
+
+
+def test_sample_checks_the_chosen_instances_in_full(clean, tmp_path):
+    """--sample 1 of 2: the other instance gets the structure, hash and record checks, and is named
+    as not checked; a change of its maps is caught by its hash, a consistent change of its
+    cameras by the record check, and one of its maps with the checksums rewritten only by
+    checking it in full (--strict fails the sampled run)."""
+    from shapenetcoco.verify.sample import choose
+
+    keys = sorted(f"{r['synset']}/{r['model_id']}" for r in records(clean))
+    (chosen,) = choose(keys, 1, 0).chosen
+    other = next(k for k in keys if k != chosen)
+    report = tmp_path / "r.json"
+    result = run_cli("verify", clean, "--sample", "1", "--json", report, "--no-progress")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "sampled 1 of 2 instances (--sample 1 --seed 0), the other 1 for structure, hashes and record only" \
+        in summary_of(result)
+    assert ("not checked: content, camera and geometry for 1 instance (not in --sample 1 --seed 0: structure, "
+            "hashes and record checked)") in summary_of(result)
+    data = json.loads(report.read_text())
+    assert data["sample"]["chosen"] == [chosen] and data["sample"]["checked_in_full"] == 1
+    assert data["instances"][other]["skipped"][0]["check"] == "content, camera and geometry"
+    assert "reprojection_px_p99" in data["instances"][chosen] and "reprojection_px_p99" not in data["instances"][other]
+
+    def damaged(corrupt, resigned: bool, name: str = "") -> Path:
+        out = tmp_path / f"{corrupt.__name__}-{resigned}{name}"
+        shutil.copytree(clean, out)
+        record = next(r for r in records(out) if f"{r['synset']}/{r['model_id']}" == other)
+        corrupt(out, out / record["split"] / record["synset"] / record["model_id"])
+        if resigned:
+            resign(out)
+        return out
+
+    out = damaged(swapped_nocs_channels, False)
+    result = run_cli("verify", out, "--sample", "1", "--no-progress")
+    assert result.returncode == 1 and "frame_00000000_Layers.exr: size " in result.stdout, result.stdout  # or sha256
+    out = damaged(swapped_poses, True)
+    result = run_cli("verify", out, "--sample", "1", "--no-progress")
+    assert result.returncode == 1 and "FAIL record: " in result.stdout, result.stdout
+    out = damaged(swapped_nocs_channels, True)
+    result = run_cli("verify", out, "--sample", "1", "--no-progress")
+    assert result.returncode == 0 and "not checked: content, camera and geometry for 1 instance" in result.stdout
+    assert run_cli("verify", out, "--sample", "1", "--strict", "--no-progress").returncode == 1
+    assert run_cli("verify", out, "--sample", "2", "--no-progress").returncode == 1
+    left_out = damaged(swapped_nocs_channels, False, "-left-out")
+    result = run_cli("verify", left_out, "--sample", "1", "--unsampled", "skip", "--quick", "--no-progress")
+    assert result.returncode == 0, result.stdout
+    assert "the other 1 left out" in summary_of(result)
+    assert "every instance check for 1 instance (left out: --sample 1 --seed 0 --unsampled skip)" in summary_of(result)
+
+
+@pytest.mark.parametrize("args, says", [(["--workers", "0"], "--workers: must be between 1 and 256"),
+                                        (["--workers", "many"], "--workers: must be a number or auto"),
+                                        (["--sample", "0"], "--sample: must be a count >= 1"),
+                                        (["--sample", "1.5"], "--sample: a fraction must lie in (0, 1]"),
+                                        (["--sample", "x"], "--sample: must be a count"),
+                                        (["--unsampled", "skip"], "--unsampled: only with --sample"),
+                                        (["--background-pixels", "0"], "--background-pixels: must be a pixel count")])
+def test_coverage_options_are_checked(clean, args, says):
+    from conftest import cli_error
+
+    assert says in cli_error("verify", clean, *args)
+
+
+def test_workers_default_to_auto(clean, tmp_path):
+    from shapenetcoco.verify.sample import auto_workers
+
+    report = tmp_path / "r.json"
+    assert run_cli("verify", clean, "--quick", "--json", report, "--no-progress").returncode == 0
+    assert json.loads(report.read_text())["workers"] == auto_workers(2)  # 2 with two instances on two cores
+    assert run_cli("verify", clean, "--quick", "--workers", "1", "--json", report, "--no-progress").returncode == 0
+    assert json.loads(report.read_text())["workers"] == 1
+
+
+# ---------------------------------------------------------------- the faster checks judge as the full-frame ones
+
+
+def test_panorama_at_pixels_equals_the_whole_background():
+    """verify's projection at chosen pixels gives what BundledPanoramas.load gives there (up to
+    load's own run-to-run float32 rounding where it supersamples), at magnified and minified sizes."""
+    from shapenetcoco.sources.backgrounds import BundledPanoramas, panoramas, projection
+    from shapenetcoco.verify.background import panorama_at, project_at
+
+    source = BundledPanoramas()
+    rng = np.random.default_rng(0)
+    for width, height, f in [(640, 480, 617.1), (128, 96, 123.4), (48, 36, 46.3), (32, 24, 10.0)]:
+        for _ in range(3):
+            spec = source.choose(rng, width, height)
+            spec["camera"] = [f, f, (width - 1) / 2 + rng.uniform(-3, 3), (height - 1) / 2 + rng.uniform(-3, 3)]
+            spec["pitch_deg"] = float(rng.uniform(-40, 80))
+            whole = source.load(spec, width, height)
+            rows, cols = rng.integers(0, height, 700), rng.integers(0, width, 700)
+            assert np.abs(panorama_at(source, spec, width, height, rows, cols) - whole[rows, cols]).max() < 1e-5
+            pano = panoramas._read_panorama(str(source._path(spec)))
+            R = source.camera_to_panorama(spec)
+            v, u = np.mgrid[0:height, 0:width]
+            every = project_at(pano, *spec["camera"], u.ravel(), v.ravel(), R).reshape(height, width, 3)
+            assert np.abs(every - projection.project_panorama(pano, *spec["camera"], width, height, R)).max() < 1e-5
+    with pytest.raises(Exception):  # a spec load refuses is refused the same way
+        panorama_at(source, dict(spec, path="../escape.exr"), 32, 24, rows[:3] % 24, cols[:3] % 32)
+
+
+def test_png_checks_equal_the_full_frame_comparison():
+    """png_against (inside the mask, white outside) finds the same pixels and largest difference
+    as comparing with the whole quantised map."""
+    from shapenetcoco.pipeline.composite import nocs_png, to_uint8
+    from shapenetcoco.verify.content import png_against
+
+    rng = np.random.default_rng(0)
+    for trial in range(40):
+        mask = np.zeros((30, 40), dtype=bool)
+        mask[5:20, 8:30] = rng.random((15, 22)) < 0.8
+        nocs = np.where(mask[..., None], rng.random((30, 40, 3)), 0.0)
+        png = nocs_png(nocs, mask)
+        for _ in range(trial % 4):
+            r, c = rng.integers(0, 30), rng.integers(0, 40)
+            png[r, c, rng.integers(0, 3)] = rng.integers(0, 256)
+        diff = np.abs(png.astype(int) - nocs_png(nocs, mask).astype(int))
+        full = None if diff.max() <= 1 else ((diff.max(-1) > 1).mean(), diff.max())
+        assert png_against(png, to_uint8(nocs[mask]), mask, 1) == full, trial
+
+
+def test_dilate_and_near_far_equal_scipy_on_the_whole_image():
+    from scipy import ndimage
+
+    from shapenetcoco.verify.background import dilate
+    from shapenetcoco.verify.geometry import near_far
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        H, W = rng.integers(5, 50, 2)
+        mask = np.zeros((H, W), dtype=bool)
+        r0, c0 = rng.integers(0, H), rng.integers(0, W)
+        r1, c1 = rng.integers(r0, H + 1), rng.integers(c0, W + 1)
+        mask[r0:r1, c0:c1] = rng.random((r1 - r0, c1 - c0)) < 0.5
+        assert np.array_equal(dilate(mask, 3), ndimage.binary_dilation(mask, iterations=3)), trial
+        square = np.ones((3, 3), dtype=bool)
+        assert np.array_equal(dilate(mask, 2, square), ndimage.binary_dilation(mask, square, iterations=2))
+        depth = (rng.random((H, W)) * mask).astype(np.float32)
+        near, far = near_far(depth, mask)
+        assert np.array_equal(near, ndimage.minimum_filter(np.where(mask, depth, np.inf), size=5)), trial
+        assert np.array_equal(far, ndimage.maximum_filter(np.where(mask, depth, -np.inf), size=5)), trial

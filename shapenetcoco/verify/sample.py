@@ -34,12 +34,13 @@ def parse_sample(text: str | None) -> int | float | None:
         elif any(c in value for c in ".eE"):
             fraction = float(value)
         else:
-            count = int(value)
-            if count < 1:
-                raise SampleError(f"must be a count >= 1 or a fraction in (0, 1], got {text!r}")
-            return count
+            fraction, count = None, int(value)
     except ValueError:
         raise SampleError(f"must be a count (10), a fraction (0.05) or a percentage (5%), got {text!r}") from None
+    if fraction is None:
+        if count < 1:
+            raise SampleError(f"must be a count >= 1 or a fraction in (0, 1], got {text!r}")
+        return count
     if not (0 < fraction <= 1) or not math.isfinite(fraction):
         raise SampleError(f"a fraction must lie in (0, 1], got {text!r}")
     return fraction
