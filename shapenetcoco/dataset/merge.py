@@ -74,7 +74,17 @@ def check_paths(out: Path, shards: list[Path]) -> None:
 
 
 def read_shard(path: Path) -> tuple[dict, list[dict]]:
-    """A finished shard's dataset.json and manifest lines (MergeError if it is none)."""
+    """A finished shard's dataset.json and manifest lines (MergeError if it is none, or if it
+    cannot be read: one line naming it, never a traceback)."""
+    try:
+        return _read_shard(path)
+    except OSError as exc:
+        where = exc.filename or path
+        raise MergeError(f"{where} cannot be read ({exc.strerror or exc}): the shard {path} is damaged or not "
+                         "readable; nothing was copied") from None
+
+
+def _read_shard(path: Path) -> tuple[dict, list[dict]]:
     meta_path = path / contract.DATASET_JSON
     if not meta_path.is_file():
         raise MergeError(f"{path} is not a dataset (no dataset.json)")
@@ -82,7 +92,7 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
     if partial.exists() and any(p.name != contract.PARTIAL_MARK for p in partial.iterdir()):
         raise MergeError(f"{path} is unfinished (.partial/ is not empty): finish it with the same generate command")
     failures = path / contract.FAILURES
-    if failures.exists() and failures.read_text().strip():
+    if failures.exists() and failures.read_bytes().strip():
         raise MergeError(f"{path} has failed instances ({failures}); fix them or re-run before merging")
     meta = read_json(meta_path, MergeError, limit="dataset")
     if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
@@ -91,7 +101,7 @@ def read_shard(path: Path) -> tuple[dict, list[dict]]:
         raise MergeError(f"{path} is a dataset of format {meta.get('format')!r}; this version merges "
                          f"{contract.FORMAT!r}: merge it with the version that made it")
     completion = meta.get("completion")
-    if isinstance(completion, dict) and completion.get("state", "finished") != "finished":
+    if isinstance(completion, dict) and completion.get("state") != "finished":  # {}: no run began
         raise MergeError(f"{path} is unfinished: its last run made {completion.get('made')} of "
                          f"{completion.get('planned')} planned instances ({completion.get('reason', 'killed')}); "
                          "finish it with the same generate command")
@@ -241,6 +251,9 @@ def plan(records: dict[str, tuple[Path, dict]], out: Path, move: bool) -> list[I
             raise MergeError(f"{shard}/{contract.MANIFEST}: {exc}; nothing was copied") from None
         except FileNotFoundError as exc:
             raise MergeError(f"{exc.filename} is missing (listed in {shard}'s manifest); nothing was copied") from None
+        except OSError as exc:  # a file where a folder belongs, no permission, ...
+            raise MergeError(f"{exc.filename or shard} cannot be read ({exc.strerror or exc}; listed in {shard}'s "
+                             "manifest); nothing was copied") from None
         instances.append(Instance(key, shard, record, files, link=linkable[shard]))
     return instances
 

@@ -208,6 +208,22 @@ def ply_colours(header: PlyHeader, data: bytes) -> tuple[np.ndarray | None, list
 # ------------------------------------------------------------------------------------ OFF
 
 
+def _off_colours(raw: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """(n, 3) OFF colours in [0, 1]: integers 0..255 when any value exceeds 1, else floats in
+    [0, 1]; NaN white and values out of range clipped, each with a note (as ``ply_colours``)."""
+    notes = []
+    finite = np.isfinite(raw)
+    if not finite.all():
+        notes.append(f"{int((~finite).any(axis=1).sum())} vertex colour(s) are not numbers (NaN or infinite); "
+                     "read as white")
+    top = 255.0 if finite.any() and np.nanmax(np.where(finite, raw, 0.0)) > 1 else 1.0
+    values = np.where(finite, raw / top, 1.0)
+    out = (values < 0) | (values > 1)
+    if out.any():
+        notes.append(f"{int(out.any(axis=1).sum())} vertex colour(s) lie outside 0..{top:g}; clipped to it")
+    return np.clip(values, 0.0, 1.0), notes
+
+
 @dataclass
 class OffMesh:
     vertices: np.ndarray        # (n, 3) float64
@@ -229,6 +245,9 @@ def read_off(data: bytes) -> OffMesh:
     if not lines or not re.fullmatch(rb"(ST)?C?N?4?n?OFF", lines[0].split()[0]):
         raise MeshFormatError("not an OFF file (its first word is not OFF, COFF, NOFF or CNOFF)")
     keyword, rest = lines[0].split()[0], lines[0].split()[1:]
+    if b"4" in keyword or b"n" in keyword:
+        raise MeshFormatError(f"{keyword.decode('ascii', 'replace')} (4D or n-dimensional OFF) is not read; "
+                              "convert it to a 3D OFF, OBJ or PLY")
     if not rest:
         if len(lines) < 2:
             raise MeshFormatError("the OFF file has no vertex and face count line")
@@ -249,9 +268,11 @@ def read_off(data: bytes) -> OffMesh:
             raise MeshFormatError(f"vertex {bad + 1} ({b' '.join(rows[bad])[:40]!r}) has fewer than 3 numbers")
         vertices = np.array([[float(x) for x in r[:3]] for r in rows], dtype=np.float64).reshape(-1, 3)
         colours = None
-        if b"C" in keyword and rows and all(len(r) >= 6 for r in rows):
-            raw = np.array([[float(x) for x in r[3:6]] for r in rows], dtype=np.float64)
-            colours = np.clip(np.nan_to_num(raw / (255.0 if raw.max() > 1 else 1.0), nan=1.0), 0.0, 1.0)
+        first = 3 + (3 if b"N" in keyword else 0)  # Geomview's order: x y z [nx ny nz] [r g b [a]] [s t]
+        if b"C" in keyword and rows and all(len(r) >= first + 3 for r in rows):
+            colours, colour_notes = _off_colours(np.array([[float(x) for x in r[first:first + 3]] for r in rows],
+                                                          dtype=np.float64))
+            notes += colour_notes
         sizes, corners = [], []
         for number, line in enumerate(body[nv:nv + nf], 1):
             words = line.split()

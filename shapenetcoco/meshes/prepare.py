@@ -152,11 +152,14 @@ def read_canon(path: Path, root: Path, out: Path | None) -> tuple[canonical.Cano
     return canon.triangulated(), [*(stage.warnings if stage is not None else []), *notes]
 
 
-def read_geometry(path: Path, axes: tuple[str, str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def read_geometry(path: Path, axes: tuple[str, str] | None = None, root: Path | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (n, 3) float64, triangles (T, 3) int64) of the mesh file ``path`` as generate
     renders it: the same parser, the same checks (:func:`check`, MeshError), the same
-    triangles, rotated from the file's ``axes`` (up, front; None: ShapeNet's) into ShapeNet's frame."""
-    canon, _ = read_canon(path, path.parent, None)
+    triangles, rotated from the file's ``axes`` (up, front; None: ShapeNet's) into ShapeNet's frame.
+    ``root``: the folder the files a mesh names (a glTF's buffers) must lie in, as generate's
+    ``--meshes`` DIR bounds them (default: the mesh's own folder)."""
+    canon, _ = read_canon(path, Path(root) if root is not None else path.parent, None)
     if axes is not None and tuple(axes) != SHAPENET_FRAME:
         canon.vertices = to_shapenet_frame(canon.vertices, *axes)
     tri, _, _ = check(canon, path)

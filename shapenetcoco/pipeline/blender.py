@@ -50,6 +50,10 @@ class WorkerStartError(RenderError):
 
 
 PROTOCOL_ENV = "SHAPENETCOCO_PROTOCOL_FDS"
+#: Signals that end a starting worker from outside (a kill, the OOM killer, a closed terminal):
+#: the instance's crash. Any other end before the ready line (an exit, SIGABRT or SIGSEGV
+#: while ``bpy`` loads) is an install that cannot start.
+EXTERNAL_SIGNALS = {signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP}
 START_TIMEOUT = 300.0  # seconds for ``import bpy`` and the worker's set-up
 
 
@@ -126,7 +130,7 @@ class WorkerProcess:
         try:
             line = self._read_line(START_TIMEOUT)
         except RenderError as exc:
-            if self.last_exit is not None and self.last_exit < 0:  # killed from outside: a crash, not a bad install
+            if self.last_exit is not None and -self.last_exit in EXTERNAL_SIGNALS:  # killed: a crash, not a bad install
                 raise RenderError(f"Blender worker crashed while starting (signal {-self.last_exit}); "
                                   f"log: {self.log_path}") from None
             how = "it timed out" if "timed out" in str(exc) else str(exc).split(";")[0].lower()

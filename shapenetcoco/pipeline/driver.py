@@ -35,6 +35,7 @@ from .. import __version__
 from ..dataset import contract
 from ..dataset import manifest as mf
 from ..dataset.exr import ExrError
+from ..dataset.jsonfile import read_json
 from ..dataset.out import (DatasetMismatch, OutUnusable, check_or_write_dataset, clear_partial, hold_lock,
                            make_partial, only_view_files, sweep_unlisted, update_dataset, write_index)
 from ..sources.items import MeshItem
@@ -74,7 +75,8 @@ class Summary:
     warnings: int = 0           # warning lines printed (dropped textures, skipped or upscaled photos, ...)
     failures: list = field(default_factory=list)
     phases: dict = field(default_factory=dict)
-    stopped: str | None = None  # why the run stopped before the end (disk full)
+    stopped: str | None = None  # why the run stopped before the end (disk full), for the user
+    stop_reason: str = "the disk was full"  # the same in a few fixed words, for dataset.json
     interrupted: bool = False   # Ctrl-C: the same command resumes
 
     def line(self) -> str:
@@ -182,9 +184,28 @@ class Generator:
             for synset in self.synsets:
                 (out / split / synset).mkdir(parents=True, exist_ok=True)
         self.done = set(records)
-        # until the run ends, OUT says it is being made: a run killed on the way leaves "running"
+        # until the run ends, OUT says it is being made: a run killed on the way leaves "running";
+        # a run refused before it builds anything puts back what was there (undo_start)
+        self.before = {"completion": read_json(out / contract.DATASET_JSON, limit="dataset",
+                                               expect=dict).get("completion", {}),
+                       "failures": (out / contract.FAILURES).read_bytes() if (out / contract.FAILURES).is_file()
+                       else None}
         update_dataset(out, completion=self.completion(self.done, state="running"))
         return self.done
+
+    def undo_start(self) -> None:
+        """OUT as it was before this run, for a run refused before any instance came back (an
+        executor that cannot start: ``--ray-address`` unreachable, no GPU): its completion and
+        the failures of the run before are put back, the build folder removed, the lock freed."""
+        before = getattr(self, "before", None)
+        try:
+            clear_partial(self.out)
+            if before is not None:
+                update_dataset(self.out, completion=before["completion"])
+                if before["failures"] is not None:
+                    mf.write_atomic(self.out / contract.FAILURES, before["failures"].decode("utf-8", "replace"))
+        finally:
+            self.release()
 
     def completion(self, listed: set[str], state: str | None = None) -> dict:
         """dataset.json's ``completion``: the instances this run planned, how many of them are
@@ -198,7 +219,7 @@ class Generator:
             state = "finished" if made == len(planned) else "incomplete"
         record["state"] = state
         if state == "incomplete":
-            record["reason"] = ("the disk was full" if self.summary.stopped else "interrupted"
+            record["reason"] = (self.summary.stop_reason if self.summary.stopped else "interrupted"
                                 if self.summary.interrupted else f"{self.summary.failed} failed (failures.jsonl)")
         return record
 
@@ -261,9 +282,9 @@ class Generator:
         shutil.rmtree(partial_dir(self.out, item.key), ignore_errors=True)
         if isinstance(exc, WorkerStartError):  # nothing can render: stop, and blame no mesh
             with self.lock:
-                self.summary.stopped = self.summary.stopped or (
-                    f"{exc}; fix the installation (pip check; python -c 'import bpy') and run the same "
-                    "command again")
+                if not self.summary.stopped:
+                    self.summary.stopped = f"{exc}; fix the installation (pip check) and run the same command again"
+                    self.summary.stop_reason = "a worker process did not start"
             return
         if disk_full(self.out, exc):
             free = shutil.disk_usage(self.out).free / 2**20
@@ -316,7 +337,10 @@ class Generator:
         bar = tqdm(total=len(todo), unit="inst", disable=not self.progress, dynamic_ncols=True,
                    desc="generate", file=sys.stderr)
 
+        results = []  # one entry per instance that came back: a refusal before the first is undone
+
         def on_result(item: MeshItem, built: Built | None, exc: BaseException | None) -> None:
+            results.append(item.key)
             if exc is None:
                 try:
                     self.install(built)
@@ -346,6 +370,10 @@ class Generator:
             executor.run(self.spec(run), todo, on_result, lambda: bool(self.summary.stopped), warn=self.warn)
         except KeyboardInterrupt:  # the executor has killed its workers; nothing half-made is listed
             self.summary.interrupted = True
+        except BaseException:
+            if not results:  # refused before it built anything: OUT is left as it was
+                self.undo_start()
+            raise
         finally:
             bar.close()
         clear_partial(self.out)

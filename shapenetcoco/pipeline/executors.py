@@ -19,6 +19,7 @@ from typing import Callable
 
 from .build import Built, BuildSpec, RemoteError, build_instance, failure_reason
 from ..errors import ArgError
+from . import limits
 from .blender import WorkerProcess
 from .settings import RunSettings
 from ..sources.items import MeshItem
@@ -92,12 +93,15 @@ class LocalExecutor:
         finally:
             for proc in self.procs:
                 proc.close()
+            limits.close_all()  # the mesh-preparing helpers of this run's threads
 
     def interrupt(self) -> None:
-        """Stop reporting results and kill every Blender worker's process group now."""
+        """Stop reporting results and kill every Blender worker's process group, and every
+        mesh-preparing helper, now."""
         self.interrupted = True
         for proc in self.procs:
             proc.interrupt()
+        limits.close_all()
 
 
 class RayExecutor:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from ..meshes import prepare
 from ..sources.items import MeshItem
+from .blender import WorkerStartError
 
 MEMORY_ENV = "SHAPENETCOCO_PREPARE_MEMORY_MB"
 START_TIMEOUT = 120.0  # seconds for a helper to import its modules
@@ -88,8 +89,9 @@ class Preparer:
         env.pop(MEMORY_ENV, None)
         if self.memory_mb:
             env[MEMORY_ENV] = str(self.memory_mb)
+        # its own session: a Ctrl-C at the terminal reaches the driver, which stops the helpers itself
         return subprocess.Popen([sys.executable, "-m", "shapenetcoco.pipeline.limits"], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, env=env, close_fds=True)
+                                stdout=subprocess.PIPE, env=env, close_fds=True, start_new_session=True)
 
     def close(self) -> None:
         if self.proc is not None:
@@ -105,12 +107,15 @@ class Preparer:
         is not counted against a mesh's --timeout."""
         try:
             kind, _ = _read(self.proc.stdout.fileno(), time.monotonic() + START_TIMEOUT)
-        except (TimeoutError, EOFError):
-            kind = None
-        if kind != "ready":
+            why = "" if kind == "ready" else f"it answered {kind!r} first"
+        except TimeoutError:
+            why = f"it gave no sign of life within {START_TIMEOUT:.0f} s"
+        except EOFError:
+            why = f"it exited (code {self.proc.wait()})"
+        if why:
             self.close()
-            raise PrepareBug(f"the mesh-preparing helper (python -m shapenetcoco.pipeline.limits) did not start "
-                             f"within {START_TIMEOUT:.0f} s")
+            raise WorkerStartError(f"the mesh-preparing helper (python -m shapenetcoco.pipeline.limits) did not "
+                                   f"start: {why}")
 
     def run(self, item: MeshItem, work: Path, timeout: float) -> prepare.PreparedMesh:
         if self.proc is None or self.proc.poll() is not None:
@@ -147,7 +152,8 @@ _ALL_LOCK = threading.Lock()
 
 @atexit.register
 def close_all() -> None:
-    """Stop every helper of this process (each also ends by itself when its stdin closes)."""
+    """Stop every helper of this process (each also ends by itself when its stdin closes): at
+    the end of a run, on an interrupt, at exit. A thread asking again gets a new one."""
     with _ALL_LOCK:
         for preparer in _ALL:
             preparer.close()
@@ -162,11 +168,11 @@ def prepare_within(item: MeshItem, work: Path, source_dir: Path | None, *, timeo
     if item.procedural is not None:
         return prepare.prepare(item, work, source_dir)
     preparer = getattr(_LOCAL, "preparer", None)
-    if preparer is None or preparer.memory_mb != memory_mb:
-        if preparer is not None:
-            preparer.close()
-        preparer = _LOCAL.preparer = Preparer(memory_mb)
-        with _ALL_LOCK:
+    with _ALL_LOCK:
+        if preparer is None or preparer.memory_mb != memory_mb or preparer not in _ALL:  # none, or closed
+            if preparer is not None:
+                preparer.close()
+            preparer = _LOCAL.preparer = Preparer(memory_mb)
             _ALL.append(preparer)
     return preparer.run(item, work, timeout)
 
@@ -178,13 +184,15 @@ def _serve() -> None:
         _, hard = resource.getrlimit(resource.RLIMIT_AS)
         limit = int(memory) << 20
         resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
-    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
-    sys.stdout = sys.stderr  # nothing else may write into the answer stream
+    stdin = sys.stdin.buffer
+    stdout = os.fdopen(os.dup(1), "wb")  # the answer pipe; fd 1 itself goes to stderr, so nothing
+    os.dup2(2, 1)                        # a library prints (at C level too) can reach the answers
+    sys.stdout = sys.stderr
     _write(stdout, ("ready", os.getpid()))
     while True:
         try:
             item, work = _read(stdin.fileno(), None)
-        except EOFError:
+        except (EOFError, KeyboardInterrupt):
             return
         try:
             answer = ("ok", prepare.prepare(item, work, None))
@@ -194,6 +202,8 @@ def _serve() -> None:
             answer = ("memory", "")
         except Exception as exc:  # a bug: the driver raises it with this traceback as its note
             answer = ("bug", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+        except KeyboardInterrupt:
+            return
         _write(stdout, answer)
 
 

@@ -151,12 +151,27 @@ class InstanceMesh:
                 import trimesh
 
                 try:  # generate's own reader: the same parse, checks and triangles as rendered
-                    vertices, triangles = read_geometry(self.path, source_axes(self.record))
+                    vertices, triangles = read_geometry(self.path, source_axes(self.record), self.asset_root())
                     self._mesh = trimesh.Trimesh(vertices, triangles, process=False)
                 except MeshError as exc:
                     self.load_error = str(exc)
                     self.reason = f"the mesh does not load ({self.load_error})"
         return self._mesh
+
+    def asset_root(self) -> Path:
+        """The folder that bounds the files the mesh names, as generate bounded them: ``--meshes``
+        of verify, else the recorded source root, when the mesh lies inside; else its folder."""
+        source = self.record.get("source")
+        recorded = source.get("root") if isinstance(source, dict) else None
+        mesh = self.path.resolve()
+        for root in (self.mesh_root, recorded):
+            if isinstance(root, (str, Path)) and str(root):
+                try:
+                    if Path(root).is_dir() and mesh.is_relative_to(Path(root).resolve()):
+                        return Path(root)
+                except OSError:
+                    continue
+        return self.path.parent
 
     def edges(self) -> np.ndarray:
         """(m, 2) vertex indices of the mesh's distinct edges."""

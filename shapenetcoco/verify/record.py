@@ -27,6 +27,7 @@ import numpy as np
 
 from ..dataset import contract
 from ..dataset.jsonfile import parse_json
+from ..pipeline.job import DEFAULTS
 from ..pipeline.plan import planned_views, render_section
 from ..pipeline.settings import RenderSettings
 
@@ -107,7 +108,10 @@ def check_record(out: Path, record: dict, meta: dict | None, problem) -> None:
     expected = render_section(settings, key, [v["distance"] for v in planned], diagonal,
                               device=str((job.get("render") or {}).get("device", "")))
     render = job.get("render") if isinstance(job.get("render"), dict) else {}
-    changed = sorted(k for k in set(expected) | set(render) if _differs(render.get(k), expected.get(k)))
+    # a key the job leaves out renders with the worker's default (job.DEFAULTS), as in a job of
+    # an earlier version; keys this version does not plan are not its to judge
+    render = {**{k[len("render."):]: v for k, v in DEFAULTS.items() if k.startswith("render.")}, **render}
+    changed = sorted(k for k in expected if _differs(render.get(k), expected.get(k)))
     if changed:
         shown = ", ".join(f"{k} {render.get(k)!r} (config gives {expected.get(k)!r})" for k in changed[:4])
         problem(job_rel, CHECK, f"render settings differ from dataset.json's config: {shown}")

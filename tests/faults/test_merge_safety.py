@@ -330,3 +330,27 @@ def test_mixed_versions_changes_nothing_when_the_versions_agree(merge_shards, tm
     shards = copies(merge_shards, tmp_path / "in")
     assert invoke("merge", tmp_path / "out", *shards, "--mixed-versions").exit_code == 0
     assert tree_digest(tmp_path / "out") == merge_shards["roomy"]
+
+
+@pytest.mark.parametrize("damage", ["instance folder a file", "failures.jsonl not UTF-8", ".partial a file"])
+def test_a_damaged_shard_is_one_line_not_a_traceback(merge_shards, tmp_path, damage):
+    """A shard whose layout is damaged in ways a plain missing file is not: one line naming
+    it (exit 2), nothing written, the other shard untouched."""
+    shards = copies(merge_shards, tmp_path / "in")
+    first = shards[0]
+    if damage == "instance folder a file":
+        record = lines(first)[0]
+        folder = first / record["split"] / record["synset"] / record["model_id"]
+        shutil.rmtree(folder)
+        folder.write_text("not a folder")
+    elif damage == "failures.jsonl not UTF-8":
+        (first / "failures.jsonl").write_bytes(b"\xff\xfe broken\n")
+    else:
+        (first / ".partial").write_text("a file")
+    before = {s: tree_digest(s) for s in shards}
+    out = tmp_path / "merged"
+    result = invoke("merge", out, *shards)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not out.exists() or not any(out.iterdir()) or not (out / "manifest.jsonl").exists()
+    assert {s: tree_digest(s) for s in shards} == before

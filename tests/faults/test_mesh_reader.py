@@ -371,3 +371,53 @@ def test_preparation_over_the_memory_limit_is_one_failure_line(tmp_path):
     assert prepare_within(tiny, tmp_path / "w", None, timeout=60, memory_mb=400).faces == 1
     (meshes / "tiny.obj").unlink()
     generate_fails(meshes, tmp_path / "out", "needs more than --memory-limit 400 MB", args=("--memory-limit", "400"))
+
+
+# ---------------------------------------------------------------- what verify's reader is bounded by
+
+
+def test_verify_reads_a_gltf_whose_buffer_lies_elsewhere_in_the_meshes_folder(tmp_path):
+    """generate bounds a glTF's files by the --meshes DIR; verify's reader uses the same root
+    (the recorded one, or verify's --meshes), not the mesh's own folder."""
+    from shapenetcoco.verify import reading_record
+    from shapenetcoco.verify.mesh import InstanceMesh
+
+    root = tmp_path / "meshes"
+    (root / "a").mkdir(parents=True)
+    (root / "bufs").mkdir()
+    path = gltf(root / "a", "model.gltf")
+    doc = json.loads(path.read_text())
+    import base64
+
+    blob = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    (root / "bufs" / "b.bin").write_bytes(blob)
+    doc["buffers"][0]["uri"] = "../bufs/b.bin"
+    path.write_text(json.dumps(doc))
+    item = MeshItem("thing", "a", "thing", str(path), asset_root=str(root))
+    assert prepare.prepare(item, tmp_path / "w", None).faces == 1  # generate
+    record = reading_record({"synset": "thing", "model_id": "a", "split": "train",
+                             "source": {"kind": "meshes", "root": str(root), "path": "a/model.gltf"}})
+    mesh = InstanceMesh(tmp_path / "out", record, None)
+    assert mesh.get() is not None and len(mesh.get().faces) == 1, mesh.reason
+    assert InstanceMesh(tmp_path / "out", record, root).get() is not None  # with verify --meshes
+
+
+# ---------------------------------------------------------------- OFF colours
+
+
+@pytest.mark.parametrize("text, expect, says", [
+    (b"CNOFF\n3 1 0\n0 0 0  0 0 1  255 0 0 255\n1 0 0  0 0 1  255 0 0 255\n0 1 0  0 0 1  255 0 0 255\n3 0 1 2\n",
+     [1.0, 0.0, 0.0], None),                                           # colours after the normals
+    (b"COFF\n3 1 0\n0 0 0 255 0 0\n1 0 0 nan 0 0\n0 1 0 255 0 0\n3 0 1 2\n", [1.0, 0.0, 0.0], "not numbers"),
+])
+def test_off_colours_are_read_from_their_own_columns(text, expect, says):
+    from shapenetcoco.meshes.headers import read_off
+
+    off = read_off(text)
+    assert off.colours[0] == pytest.approx(expect)
+    assert (says is None and not off.notes) or any(says in n for n in off.notes), off.notes
+
+
+def test_four_dimensional_off_is_refused(tmp_path):
+    (tmp_path / "h.off").write_bytes(b"4OFF\n3 1 0\n0 0 0 2\n2 0 0 2\n0 2 0 2\n3 0 1 2\n")
+    refused(tmp_path / "h.off", tmp_path / "w", "4OFF", "not read")

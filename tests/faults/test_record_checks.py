@@ -204,3 +204,33 @@ def test_the_json_report_is_never_written_inside_the_dataset(recorded, tmp_path,
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert "--json" in result.stderr and "lies inside the dataset" in result.stderr, result.stderr
     assert tree_digest(out) == before
+
+
+def test_a_run_refused_before_it_builds_leaves_out_as_it_was(tmp_path):
+    """An executor that cannot start (here: one that refuses like an unreachable --ray-address)
+    leaves dataset.json's completion and the failures of the run before as they were."""
+    from shapenetcoco.errors import ArgError
+    from shapenetcoco.pipeline.driver import Generator
+    from shapenetcoco.pipeline.settings import RenderSettings, RunSettings
+    from shapenetcoco.sources.items import MeshItem
+
+    out = tmp_path / "out"
+    CliRunner().invoke(cli.main, ["generate", str(out), "--meshes", str(bad_meshes(tmp_path / "m")), "--category",
+                                  "thing", "--variant", "plain", "--views", "1", "--no-progress"])
+    before = tree_digest(out)
+
+    class Refusing:
+        def run(self, spec, items, on_result, stop, warn):
+            raise ArgError("--ray-address", "cannot join the cluster")
+
+    settings = RenderSettings.from_record(json.loads((out / "dataset.json").read_text())["config"])
+    items = [MeshItem("thing", "thing", "a", str(tmp_path / "m" / "a.obj")),
+             MeshItem("thing", "thing", "b", str(tmp_path / "m" / "b.off"))]
+    generator = Generator(out, settings, items, {"thing/a": "train", "thing/b": "train"}, progress=False)
+    with pytest.raises(ArgError):
+        generator.run(Refusing(), RunSettings(out=out))
+    after = tree_digest(out)
+    changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
+    assert changed <= {".lock", ".logs", ".logs/runs.jsonl"}, changed  # the lock's pid line, the run log
+    assert json.loads((out / "dataset.json").read_text())["completion"]["state"] == "incomplete"
+    assert not (out / ".partial").exists() and generator.lock_file is None

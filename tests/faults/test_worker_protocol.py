@@ -22,6 +22,9 @@ print("Unable to initialise audio")          # Blender's chatter on stdout, befo
 sys.stdout.flush()
 raise ImportError("numpy.core.multiarray failed to import (a stand-in for a broken bpy)")
 '''
+ABORTING = '''import os
+os.abort()                                     # SIGABRT while bpy loads: the install, not a kill
+'''
 EXITING = '''import os, sys
 sys.stdout.write('{"job": "x", "ok": true}\\n')  # a line that looks like an answer
 sys.stdout.flush()
@@ -74,7 +77,7 @@ def broken_bpy(tmp_path: Path, text: str) -> dict:
 
 
 @pytest.mark.parametrize("text, says", [(NOT_IMPORTING, "numpy.core.multiarray failed to import"),
-                                        (EXITING, "did not start")])
+                                        (EXITING, "did not start"), (ABORTING, "signal 6")])
 def test_a_worker_that_cannot_start_stops_the_run_in_one_line(tmp_path, text, says):
     env = broken_bpy(tmp_path, text)
     (tmp_path / "around").mkdir()
@@ -92,7 +95,8 @@ def test_a_worker_that_cannot_start_stops_the_run_in_one_line(tmp_path, text, sa
     assert "out of protocol" not in result.stderr
     assert not any(line.startswith("failed: ") for line in result.stderr.splitlines())  # no mesh is blamed
     assert (out / "failures.jsonl").read_text() == ""
-    assert json.loads((out / "dataset.json").read_text())["completion"]["state"] == "incomplete"
+    completion = json.loads((out / "dataset.json").read_text())["completion"]
+    assert completion["state"] == "incomplete" and completion["reason"] == "a worker process did not start"
     assert tree_digest(tmp_path / "around") == before
 
 

@@ -33,7 +33,9 @@ from shapenetcoco.dataset import writer
 
 ROOT = Path(__file__).resolve().parents[2]
 IMAGES = "./usr/share/backgrounds/mate/nature"
-COPYRIGHT = "Files: *\nCopyright: 2010 Someone\nLicense: GPL-2+\n"
+COPYRIGHT = ("Format: https://www.debian.org/doc/packaging-manuals/copyright-format/1.0/\n"  # as the package's
+             "Upstream-Name: MATE Backgrounds\nSource: https://git.mate-desktop.org/mate-backgrounds/\n\n"
+             "Files: *\nCopyright: 2010 Someone\nLicense: GPL-2+\n")
 MARK = ".shapenetcoco-photos"
 
 
@@ -549,3 +551,21 @@ def test_a_killed_runs_staging_folder_is_cleared_only_when_it_holds_files(place)
     before = tree_digest(place)
     one_line(fetch(dest, package), 2, ".partial holds a folder (mine)")
     assert tree_digest(place) == before
+
+
+@pytest.mark.parametrize("copyright_text", [None, "Photos by me, CC-BY-4.0\n"])
+def test_a_users_own_photo_folder_is_never_taken_for_an_earlier_fetch(place, copyright_text):
+    """A --backgrounds folder of one's own holds photos and the LICENSES.json that lists them,
+    as an earlier fetch-photos' did; without the package's copyright file it is not ours."""
+    dest = place / "out" / "mine"
+    dest.mkdir()
+    for name, data in photos().items():
+        (dest / name).write_bytes(data)
+    (dest / "LICENSES.json").write_text(json.dumps(dict.fromkeys(photos(), "CC-BY-4.0")))
+    if copyright_text is not None:
+        (dest / "copyright").write_text(copyright_text)
+    before = tree_digest(place)
+    one_line(fetch(dest, deb(place / "in" / "mate.deb")), 2, "not empty")
+    after = tree_digest(place)
+    assert {k: v for k, v in after.items() if not k.startswith("in")} == \
+        {k: v for k, v in before.items() if not k.startswith("in")}  # DEST and the rest untouched

@@ -306,7 +306,14 @@ def _earlier_copy(dest: Path, names: list[str]) -> bool:
     """Whether DEST, without the mark, is a photo folder an earlier fetch-photos wrote: its
     ``LICENSES.json``, ``copyright`` and the photos that lists, nothing else."""
     table = _listed(dest)
-    return table is not None and set(names) <= {LICENSES_FILE, "copyright", *table}
+    if table is None or not set(names) <= {LICENSES_FILE, "copyright", *table} or not _regular(dest / "copyright"):
+        return False
+    try:  # a user's own photo folder has a LICENSES.json too: only the package's copyright file tells
+        with open(dest / "copyright", "rb") as f:
+            head = f.read(4096).decode("utf-8", "replace")
+    except OSError:
+        return False
+    return PACKAGE in head
 
 
 def _complete(dest: Path) -> bool:
