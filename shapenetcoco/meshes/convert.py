@@ -150,8 +150,11 @@ class _Gltf:
                 raise MeshFormatError(f"buffer {i} holds {held} bytes but declares {declared} (a cut file or "
                                       "a short data: URI)")
         views = self._list("bufferViews")
+        buffers = len(self._list("buffers"))
         for i, view in enumerate(views):
             buffer = int(view.get("buffer", 0))
+            if not 0 <= buffer < buffers:  # a negative index would wrap around in Python
+                raise MeshFormatError(f"bufferView {i} names buffer {buffer}, but the file has {buffers}")
             end = int(view.get("byteOffset", 0)) + int(view["byteLength"])
             if end > len(self.buffer(buffer)):
                 raise MeshFormatError(f"bufferView {i} reaches byte {end} of buffer {buffer}, which holds "
@@ -159,6 +162,9 @@ class _Gltf:
         for i, accessor in enumerate(self._list("accessors")):
             if "bufferView" not in accessor:
                 continue
+            if not 0 <= int(accessor["bufferView"]) < len(views):
+                raise MeshFormatError(f"accessor {i} names bufferView {accessor['bufferView']}, but the file has "
+                                      f"{len(views)}")
             view = views[int(accessor["bufferView"])]
             item = _COMPONENT.get(int(accessor["componentType"]), 4) * _TYPE.get(str(accessor["type"]), 1)
             count = int(accessor["count"])

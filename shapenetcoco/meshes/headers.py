@@ -173,6 +173,8 @@ def ply_colours(header: PlyHeader, data: bytes) -> tuple[np.ndarray | None, list
     if columns is None:
         return None, []
     types = [vertex.properties[c].dtype for c in columns]
+    if not vertex.scalar:  # a list among the vertex's properties: its columns move row by row
+        return None, []
     if header.format == "ascii":
         rows = _ascii_rows(header, data)[0][header.elements.index(vertex)]
         with np.errstate(all="ignore"):

@@ -242,7 +242,8 @@ def test_binary_ply_float_nan_colour_is_white(tmp_path):
 # ---------------------------------------------------------------- glTF messages
 
 
-def gltf(tmp_path: Path, name: str, *, material: int | None = None, short: bool = False) -> Path:
+def gltf(tmp_path: Path, name: str, *, material: int | None = None, short: bool = False,
+         view: int = 0) -> Path:
     positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype="<f4").tobytes()
     indices = np.array([0, 1, 2], dtype="<u2").tobytes() + b"\0\0"
     blob = positions + indices
@@ -257,7 +258,7 @@ def gltf(tmp_path: Path, name: str, *, material: int | None = None, short: bool 
            "buffers": [{"byteLength": len(blob), "uri": uri}],
            "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36},
                            {"buffer": 0, "byteOffset": 36, "byteLength": 6}],
-           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+           "accessors": [{"bufferView": view, "componentType": 5126, "count": 3, "type": "VEC3",
                           "min": [0, 0, 0], "max": [1, 1, 0]},
                          {"bufferView": 1, "componentType": 5123, "count": 3, "type": "SCALAR"}]}
     path = tmp_path / name
@@ -269,6 +270,7 @@ def gltf(tmp_path: Path, name: str, *, material: int | None = None, short: bool 
     ({"material": 3}, "primitive 0 of mesh 0 names material 3, but the file has 1 material(s)"),
     ({"material": -1}, "names material -1"),
     ({"short": True}, "buffer 0 holds 20 bytes but declares 44"),
+    ({"view": -1}, "accessor 0 names bufferView -1, but the file has 2"),
 ])
 def test_gltf_faults_are_named_for_what_they_are(tmp_path, kwargs, says):
     text = refused(gltf(tmp_path, "m.gltf", **kwargs), tmp_path / "w", says)
