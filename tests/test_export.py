@@ -95,6 +95,16 @@ def test_webdataset_read_back(procedural_dataset, exported, tmp_path):
         assert all(set(s) - {"__key__", "__url__", "__local_path__"} ==
                    {"rgb.png", "mask_00.npy", "camera.json", "pose.json", "meta.json"} for s in samples)
         orders.append([s["__key__"] for s in samples])
+    # --compress: the float maps gzipped, decoded by the library as they are
+    run_cli("export", procedural_dataset, tmp_path / "gz", "--format", "webdataset", "--compress", "--no-progress",
+            check=0)
+    gz = json.loads((tmp_path / "gz" / "export.json").read_text())
+    assert sum(f["bytes"] for f in gz["files"].values()) < sum(f["bytes"] for f in record["files"].values()) / 2
+    for sample in wds.WebDataset([str(tmp_path / "gz" / f) for f in gz["files"]], shardshuffle=False).decode():
+        synset, model_id, view = sample["__key__"].split("/")
+        want = expected_view(procedural_dataset, records[f"{synset}/{model_id}"], int(view))
+        for layer in contract.EXR_LAYERS:
+            assert np.array_equal(sample[f"{layer.name}.npy.gz"], want[layer.name]), layer.name
     assert orders[0] == orders[1] and sorted(orders[0]) == sorted(f"{k}/{v:08d}" for k, v in seen)
     assert orders[0] != [f"{k}/{v:08d}" for k, v in seen]
     assert tree(tmp_path / "a") == tree(tmp_path / "b")

@@ -28,7 +28,8 @@ def single(tmp_path_factory) -> Path:
 
 
 def same_dataset(a: Path, b: Path) -> None:
-    for name in ("manifest.jsonl", "dataset.json", "splits/train.txt", "splits/val.txt", "splits/test.txt"):
+    for name in ("manifest.jsonl", "dataset.json", "splits/train.txt", "splits/val.txt", "splits/test.txt",
+                 "README.md", "contact_sheet.png"):  # the dataset card too: a merge writes a single run's
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 

@@ -29,7 +29,7 @@ def _module(fmt: str):
 
 
 def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, shuffle: int | None = None,
-               maps: str | None = None, progress: bool = True, echo=None) -> dict:
+               maps: str | None = None, progress: bool = True, echo=None, compress: bool = False) -> dict:
     """Export dataset ``out`` into ``dest`` as ``fmt``; returns the export record (export.json)."""
     from tqdm import tqdm
 
@@ -40,6 +40,8 @@ def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, s
         if given:
             raise ArgError(given[0], "not for --format xnocs (its layout is the original: every PNG and "
                                      "CameraPose.json of every view, in folders)")
+    if compress and fmt != "webdataset":
+        raise ArgError("--compress", f"only for --format webdataset ({fmt} is compressed as it is)")
     shard = parse_shard_size(shard_size or DEFAULT_SHARD) if fmt != "xnocs" else None
     module = _module(fmt)
     dataset = open_dataset(out, check=True)
@@ -50,7 +52,7 @@ def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, s
         raise ExportError(f"OUT: {out}/dataset.json records no image size (intrinsics): a Parquet schema needs it")
     destination = Destination(dest, Path(out), fmt)
     destination.check()
-    if hasattr(module, "estimate"):
+    if hasattr(module, "estimate") and not compress:  # compressed sizes are known only once written
         destination.room(module.estimate(dataset, chosen))
     running = generating(Path(out))
     if running:
@@ -61,9 +63,10 @@ def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, s
                dynamic_ncols=True)
     try:
         with destination:
-            splits = module.export(dataset, destination, chosen, shard, shuffle, bar)
+            splits = module.export(dataset, destination, chosen, shard, shuffle, bar,
+                                   **({"compress": True} if compress else {}))
             check_counts(fmt, expected, module.count(destination, splits))
-            record = export_record(dataset, fmt, chosen, shuffle, shard, splits)
+            record = export_record(dataset, fmt, chosen, shuffle, shard, splits, compress)
             text, sheet = card.build(Path(out), [inst.record for inst in dataset], dataset.meta, layout=fmt,
                                      extra=card_lines(fmt, splits, chosen))
             destination.install_all(record, text, sheet)
@@ -91,11 +94,13 @@ def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, s
 @click.option("--maps", metavar="NAMES", help="webdataset, parquet: only these maps, comma-separated names of "
               "the data contract (rgb, Color_01, NOXRayTL_00, NOXRayTL_01, nocs_00, ..., hits) [default: all]; "
               "the camera is always there.")
+@click.option("--compress", is_flag=True, help="webdataset: the float maps gzipped (<layer>.npy.gz, which "
+              "webdataset and datasets decode too): several times smaller, slower to write and read.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def command(out, dest, fmt, shard_size, shuffle, maps, no_progress):
+def command(out, dest, fmt, shard_size, shuffle, maps, compress, no_progress):
     """Export dataset OUT (the instances its manifest lists, each file checked against its sha256)
     into DEST as webdataset shards, Parquet files or the X-NOCS layout, with a dataset card
     (README.md) and export.json. DEST is new (in an existing folder), empty, or an earlier
     export's; every file is staged and renamed, export.json last. Same input and options, same
     bytes."""
-    run_export(out, dest, fmt, shard_size, shuffle, maps, progress=not no_progress)
+    run_export(out, dest, fmt, shard_size, shuffle, maps, progress=not no_progress, compress=compress)

@@ -307,9 +307,10 @@ def generating(out: Path) -> str | None:
     return None
 
 
-def export_record(dataset: Dataset, fmt: str, maps, shuffle, shard: ShardSize | None, splits: dict) -> dict:
+def export_record(dataset: Dataset, fmt: str, maps, shuffle, shard: ShardSize | None, splits: dict,
+                  compress: bool = False) -> dict:
     return {"export": {"format": fmt, "shapenetcoco": __version__, "maps": list(maps) if maps else None,
-                       "shuffle": shuffle, "shard_size": shard.record() if shard else None},
+                       "shuffle": shuffle, "shard_size": shard.record() if shard else None, "compress": compress},
             "source": source_record(dataset), "splits": splits}
 
 
@@ -318,10 +319,26 @@ def card_lines(fmt: str, splits: dict, maps) -> list[str]:
     lines = [f"This folder is the dataset exported with `shapenetcoco export OUT DEST --format {fmt}`; "
              "`export.json` lists every file with its sha256, bytes and views.", ""]
     if fmt != "xnocs":
-        lines += ["| split | files | views |", "|---|---:|---:|"]
-        lines += [f"| {s} | {len(v['files'])} | {v['views']} |" for s, v in splits.items()]
+        lines += ["| split | files | views |", "|---|---|---:|"]
+        lines += [f"| {s} | {_files(v['files'])} | {v['views']} |" for s, v in splits.items()]
         lines += ["", f"Maps in each sample: {', '.join(f'`{m}`' for m in maps)}.", ""]
     return lines
+
+
+def _files(names: list[str]) -> str:
+    """``train-{000000..000003}.tar``: a split's files as a brace pattern (webdataset's), or none."""
+    if not names:
+        return "none"
+    if len(names) == 1:
+        return f"`{names[0]}`"
+    first, last = names[0], names[-1]
+    start = next(i for i, (a, b) in enumerate(zip(first, last)) if a != b)
+    while start and first[start - 1].isdigit():
+        start -= 1
+    end = start
+    while end < len(first) and first[end].isdigit():
+        end += 1
+    return f"`{first[:start]}{{{first[start:end]}..{last[start:end]}}}{first[end:]}` ({len(names)} files)"
 
 
 def check_counts(fmt: str, expected: dict[str, int], found: dict[str, int]) -> None:

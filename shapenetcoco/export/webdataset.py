@@ -6,12 +6,14 @@ no dot, percent-encoded) and holds, as the webdataset library decodes them witho
 code: ``rgb.png``, ``color_01.png``, ``noxraytl_00.png``, ``noxraytl_01.png`` (the PNGs' own
 bytes; field names in lower case, as the library reads them), each ``Layers.exr`` layer as ``<layer>.npy`` ((H, W, 3) or (H, W) float32, as stored),
 ``camera.json`` (Camera.json's bytes), ``pose.json`` (CameraPose.json's bytes) and
-``meta.json`` (split, category, synset, model id, view). Tar members carry no time, owner
+``meta.json`` (split, category, synset, model id, view). ``--compress``: the float maps as
+``<layer>.npy.gz`` (gzip, mostly zeros off the object: several times smaller), decoded too. Tar members carry no time, owner
 or mode of this machine, so the same input and options give the same bytes.
 """
 
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import tarfile
@@ -23,12 +25,15 @@ from .common import Destination, ShardSize, about, npy, sample_key, views_in_ord
 BLOCK = tarfile.BLOCKSIZE
 
 
-def members(view: View, maps) -> list[tuple[str, bytes]]:
-    """``(field, bytes)`` of one sample, in a fixed order."""
+def members(view: View, maps, compress: bool = False) -> list[tuple[str, bytes]]:
+    """``(field, bytes)`` of one sample, in a fixed order; ``compress``: the float maps gzipped
+    (``<layer>.npy.gz``, no time in the header), which webdataset and datasets also decode."""
     out = []
     for name in maps:
         if name in PNG_MAPS:
             out.append((f"{name.lower()}.png", view.read_bytes(PNG_MAPS[name])))
+        elif compress:
+            out.append((f"{name}.npy.gz", gzip.compress(npy(view[name]), compresslevel=6, mtime=0)))
         else:
             out.append((f"{name}.npy", npy(view[name])))
     out.append(("camera.json", view.read_bytes(contract.CAMERA if view.instance.dataset.format == contract.FORMAT
@@ -65,7 +70,7 @@ def estimate(dataset, maps) -> int:
     return total
 
 
-def export(dataset, dest: Destination, maps, shard: ShardSize, shuffle, bar) -> dict:
+def export(dataset, dest: Destination, maps, shard: ShardSize, shuffle, bar, compress: bool = False) -> dict:
     """Write every split's shards (staged in DEST); returns ``{split: {"files", "views"}}``."""
     splits = {}
     for split in contract.SPLITS:
@@ -75,7 +80,7 @@ def export(dataset, dest: Destination, maps, shard: ShardSize, shuffle, bar) -> 
         try:
             for inst, index in views_in_order(dataset, split, shuffle):
                 view = inst.view(index)
-                fields = members(view, maps)
+                fields = members(view, maps, compress)
                 size = tar_bytes(fields)
                 if hashed is not None and shard.full(hashed.size, hashed.samples, size):
                     tar.close()
