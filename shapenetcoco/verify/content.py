@@ -43,11 +43,14 @@ def png_against(png: np.ndarray, inside: np.ndarray, mask: np.ndarray, levels: i
     """Where ``png`` differs from the map it encodes by more than ``levels``: the map is
     ``inside`` (``(n, 3)`` uint8) at the ``mask`` pixels and white elsewhere. None where it
     does not, else (fraction of pixels, largest difference)."""
-    outside = any3(png < contract.WHITE - levels) & ~mask
-    diff_in = np.abs(png[mask].astype(np.int16) - inside)
-    over_in = any3(diff_in > levels)
-    if not (outside.any() or over_in.any()):
-        return None
+    low = png < contract.WHITE - levels  # off white by more than ``levels``
+    seen = png[mask]
+    diff_in = np.abs(seen.astype(np.int16) - inside)
+    over = diff_in > levels
+    if np.count_nonzero(low) == np.count_nonzero(seen < contract.WHITE - levels) and not over.any():
+        return None  # every pixel off white lies inside the mask, and there it equals the map
+    outside = any3(low) & ~mask
+    over_in = any3(over)
     worst = max(int(diff_in.max(initial=0)), int((contract.WHITE - png[~mask]).max(initial=0)))
     return (int(outside.sum()) + int(over_in.sum())) / mask.size, worst
 
@@ -115,8 +118,10 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
         if img.shape[:2] != (H, W):
             problem(rel / paths[name].name, "content", f"image is {img.shape[1]}x{img.shape[0]}, maps are {W}x{H}")
             return None
-    for name, array in ch.items():
-        if not np.isfinite(array).all():
+    for name, array in ch.items():  # a finite sum: every value finite (else look at each value)
+        with np.errstate(over="ignore", invalid="ignore"):
+            total = array.sum()
+        if not np.isfinite(total) and not np.isfinite(array).all():
             problem(exr_name, "content", f"channel {name} holds NaN or Inf")
             return None
     mask00, mask01 = contract.channel(ch, contract.EXR_MASK_00), contract.channel(ch, contract.EXR_MASK_01)
