@@ -239,9 +239,13 @@ def surface_distance(mesh, points: np.ndarray, samples: int = 100_000, k: int = 
     face = np.concatenate([np.asarray(face, dtype=np.int64), np.arange(len(faces))])
     k = min(k, len(surface))
     _, index = cKDTree(surface).query(points, k=k)
-    index = np.asarray(index).reshape(len(points), k)
-    triangles = vertices[faces[face[index].ravel()]]
-    repeated = np.repeat(points, k, axis=0)
-    closest = trimesh.triangles.closest_point(triangles, repeated)
-    dist = np.linalg.norm(closest - repeated, axis=1).reshape(len(points), k)
-    return np.where(np.isfinite(dist), dist, np.inf).min(axis=1)
+    # each point's candidate faces, once each (its nearest samples often lie on one face)
+    near = np.sort(face[np.asarray(index).reshape(len(points), k)], axis=1)
+    first = np.ones(near.shape, dtype=bool)
+    first[:, 1:] = near[:, 1:] != near[:, :-1]
+    which = np.repeat(np.arange(len(points)), k)[first.ravel()]
+    repeated = points[which]
+    closest = trimesh.triangles.closest_point(vertices[faces[near[first]]], repeated)
+    dist = np.linalg.norm(closest - repeated, axis=1)
+    dist = np.where(np.isfinite(dist), dist, np.inf)
+    return np.minimum.reduceat(dist, np.flatnonzero(np.r_[True, which[1:] != which[:-1]]))
