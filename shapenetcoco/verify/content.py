@@ -34,17 +34,23 @@ def decode_png(data: bytes) -> np.ndarray:
         return np.asarray(im if im.mode == "RGB" else im.convert("RGB"))
 
 
+def nonzero(a: np.ndarray) -> int:
+    """``np.count_nonzero(a)`` of a float array (counted on a boolean one: several times faster)."""
+    return int(np.count_nonzero(a != 0))
+
+
 def any3(a: np.ndarray) -> np.ndarray:
     """``a.any(-1)`` of an (..., 3) boolean array (three slices: several times faster)."""
     return a[..., 0] | a[..., 1] | a[..., 2]
 
 
-def png_against(png: np.ndarray, inside: np.ndarray, mask: np.ndarray, levels: int) -> tuple[float, int] | None:
+def png_against(png: np.ndarray, inside: np.ndarray, mask: np.ndarray, levels: int,
+                where: np.ndarray | None = None) -> tuple[float, int] | None:
     """Where ``png`` differs from the map it encodes by more than ``levels``: the map is
-    ``inside`` (``(n, 3)`` uint8) at the ``mask`` pixels and white elsewhere. None where it
-    does not, else (fraction of pixels, largest difference)."""
+    ``inside`` (``(n, 3)`` uint8) at the ``mask`` pixels (``where``: their flat indices) and
+    white elsewhere. None where it does not, else (fraction of pixels, largest difference)."""
     low = png < contract.WHITE - levels  # off white by more than ``levels``
-    seen = png[mask]
+    seen = png.reshape(-1, 3)[np.flatnonzero(mask) if where is None else where]
     diff_in = np.abs(seen.astype(np.int16) - inside)
     over = diff_in > levels
     if np.count_nonzero(low) == np.count_nonzero(seen < contract.WHITE - levels) and not over.any():
@@ -118,15 +124,19 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
         if img.shape[:2] != (H, W):
             problem(rel / paths[name].name, "content", f"image is {img.shape[1]}x{img.shape[0]}, maps are {W}x{H}")
             return None
-    for name, array in ch.items():  # a finite sum: every value finite (else look at each value)
-        with np.errstate(over="ignore", invalid="ignore"):
-            total = array.sum()
-        if not np.isfinite(total) and not np.isfinite(array).all():
+    extremes = {}  # channel -> (min, max): a NaN or an infinity shows in one of them
+    for name, array in ch.items():
+        extremes[name] = (float(array.min()), float(array.max()))
+        if not (np.isfinite(extremes[name][0]) and np.isfinite(extremes[name][1])):
             problem(exr_name, "content", f"channel {name} holds NaN or Inf")
             return None
     mask00, mask01 = contract.channel(ch, contract.EXR_MASK_00), contract.channel(ch, contract.EXR_MASK_01)
     mask = mask00 > 0.5
-    outside = ~mask
+    where = np.flatnonzero(mask)  # the mask's pixels, flat: cheaper to gather than a boolean index
+
+    def at_mask(array):
+        return array.reshape(-1, *array.shape[2:])[where]
+
     nocs = [[ch[c] for c in layer.channel_names] for layer in (contract.EXR_NOCS_00, contract.EXR_NOCS_01)]
     d0, d1 = contract.channel(ch, contract.EXR_DEPTH_00), contract.channel(ch, contract.EXR_DEPTH_01)
     hits = contract.channel(ch, contract.EXR_HITS)
@@ -145,36 +155,39 @@ def check_view(out, folder, rel, index, record, intr, tol: Tolerances, problem,
     if not np.array_equal(mask01 > 0.5, mask):
         bad("mask_01 disagrees with mask_00 (the last hit exists exactly where the first does)")
     points = []  # each layer's NOCS at the mask's pixels, (n, 3) float64
-    for name, layer in (("nocs_00", nocs[0]), ("nocs_01", nocs[1])):
-        low, high = min(float(c.min()) for c in layer), max(float(c.max()) for c in layer)
+    for name, layer in ((contract.EXR_NOCS_00, nocs[0]), (contract.EXR_NOCS_01, nocs[1])):
+        low = min(extremes[c][0] for c in name.channel_names)
+        high = max(extremes[c][1] for c in name.channel_names)
         if low < -tol.nocs_range or high > 1 + tol.nocs_range:
-            bad(f"{name} outside [0, 1] (min {low:.4g}, max {high:.4g})")
-        if any(((c != 0) & outside).any() for c in layer):
-            bad(f"{name} is non-zero outside mask_00 (mask disagrees with the NOCS)")
-        inside = np.stack([c[mask] for c in layer], axis=-1).astype(np.float64)
+            bad(f"{name.name} outside [0, 1] (min {low:.4g}, max {high:.4g})")
+        inside = np.stack([at_mask(c) for c in layer], axis=-1).astype(np.float64)
+        # non-zero outside the mask: more non-zero values than inside it
+        if any(nonzero(c) != np.count_nonzero(inside[:, i]) for i, c in enumerate(layer)):
+            bad(f"{name.name} is non-zero outside mask_00 (mask disagrees with the NOCS)")
         points.append(inside)
-        if mask.any() and (inside == 0).all(-1).mean() > 0.001:
-            bad(f"{name} is zero inside mask_00 (mask disagrees with the NOCS)")
-    for name, depth in (("depth_00", d0), ("depth_01", d1)):
-        if (depth[mask] <= 0).any() or ((depth != 0) & outside).any():
+        if where.size and (inside == 0).all(-1).mean() > 0.001:
+            bad(f"{name.name} is zero inside mask_00 (mask disagrees with the NOCS)")
+    depths = (at_mask(d0).astype(np.float64), at_mask(d1).astype(np.float64))
+    for name, depth, inside in (("depth_00", d0, depths[0]), ("depth_01", d1, depths[1])):
+        if (inside <= 0).any() or nonzero(depth) != np.count_nonzero(inside):
             bad(f"{name} is not positive exactly inside mask_00")
-    depths = (d0[mask].astype(np.float64), d1[mask].astype(np.float64))
     if (depths[1] < depths[0] - tol.depth_order * diag).any():
         bad("depth_01 is smaller than depth_00 (the last hit lies in front of the first)")
-    if (hits[mask] < 1).any() or ((hits != 0) & outside).any() or (np.rint(hits) != hits).any():
+    hits_in = at_mask(hits)
+    if (hits_in < 1).any() or nonzero(hits) != np.count_nonzero(hits_in) or (np.rint(hits) != hits).any():
         bad("hits is not a count >= 1 inside mask_00 and 0 outside")
     for png, layer, inside in ((contract.NOCS_00, contract.EXR_NOCS_00, points[0]),
                                (contract.NOCS_01, contract.EXR_NOCS_01, points[1])):
         if png in pngs:
-            found = png_against(pngs[png], to_uint8(inside), mask, tol.png_levels)
+            found = png_against(pngs[png], to_uint8(inside), mask, tol.png_levels, where)
             if found is not None:
                 frac, worst = found
                 fail(f"differs from {paths[contract.LAYERS].name}'s {layer.name} quantised "
                      f"({100 * frac:.1f} % of pixels, up to {worst} levels)", rel / paths[png].name)
     if contract.COLOR_01 in pngs:
-        peel = np.stack([ch[c][mask] for c in contract.EXR_PEEL_01.channel_names], axis=-1)
+        peel = np.stack([at_mask(ch[c]) for c in contract.EXR_PEEL_01.channel_names], axis=-1)
         peel = to_uint8(linear_to_srgb(np.clip(peel, 0, 1)))
-        if png_against(pngs[contract.COLOR_01], peel, mask, tol.png_levels) is not None:
+        if png_against(pngs[contract.COLOR_01], peel, mask, tol.png_levels, where) is not None:
             fail(f"differs from {paths[contract.LAYERS].name}'s peel_01 quantised",
                  rel / paths[contract.COLOR_01].name)
     check_color(pngs.get(contract.COLOR_00), mask, camera, out, record, rel / paths[contract.COLOR_00].name, fail,
