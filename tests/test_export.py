@@ -73,7 +73,7 @@ def test_webdataset_read_back(procedural_dataset, exported, tmp_path):
     # Hugging Face datasets reads the shards too, its card's configs naming them by split
     import datasets
 
-    loaded = datasets.load_dataset(str(exported["webdataset"]))
+    loaded = datasets.load_dataset(str(exported["webdataset"]), cache_dir=str(tmp_path / "hf"))  # no shared cache
     for split in loaded:
         assert len(loaded[split]) == record["splits"][split]["views"]
         row = loaded[split][0]
@@ -110,7 +110,7 @@ def test_webdataset_read_back(procedural_dataset, exported, tmp_path):
     assert tree(tmp_path / "a") == tree(tmp_path / "b")
 
 
-def test_parquet_read_back_with_pyarrow_and_datasets(procedural_dataset, exported):
+def test_parquet_read_back_with_pyarrow_and_datasets(procedural_dataset, exported, tmp_path):
     import datasets
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -147,7 +147,9 @@ def test_parquet_read_back_with_pyarrow_and_datasets(procedural_dataset, exporte
                     assert arrays.dtype == np.float32 and np.array_equal(arrays[i], want[layer]), layer
     assert rows == sum(r["views"] for r in records.values())
 
-    loaded = datasets.load_dataset(str(dest))            # the card's configs: a split per file pattern
+    # the card's configs: a split per file pattern (a cache of this test's own: the user's cache
+    # knows local files by path and size, and an earlier run's files may share both)
+    loaded = datasets.load_dataset(str(dest), cache_dir=str(tmp_path / "hf"))
     assert {s: len(d) for s, d in loaded.items()} == {s: v["views"] for s, v in record["splits"].items() if v["views"]}
     for split in loaded:
         numpy_rows = loaded[split].with_format("numpy")
@@ -257,7 +259,7 @@ def test_the_card_in_out_and_in_each_export(procedural_dataset, exported, tmp_pa
 
     import datasets  # the card's configs make OUT itself loadable (its RGB images)
 
-    loaded = datasets.load_dataset(str(out))
+    loaded = datasets.load_dataset(str(out), cache_dir=str(tmp_path / "hf"))
     assert {s: len(d) for s, d in loaded.items()} == {s: sum(r["views"] for r in records if r["split"] == s)
                                                       for s in contract.SPLITS if any(r["split"] == s for r in records)}
     # verify holds the card to the manifest

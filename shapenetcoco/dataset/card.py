@@ -17,6 +17,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -166,11 +167,12 @@ def command(meta: dict, records: list[dict]) -> str:
     if kind == "procedural":
         limit = max([r["source"]["procedural"][1] + 1 for r in records
                      if isinstance(r.get("source"), dict) and "procedural" in r["source"]] or [0])
-        parts += [f"--categories {','.join(names)}"] + ([f"--limit {limit}"] if limit else [])
+        parts += [f"--categories {shlex.quote(','.join(names))}"] + ([f"--limit {limit}"] if limit else [])
     elif kind == "shapenet":
-        parts += ["--shapenet SHAPENET_DIR", f"--categories {','.join(names)}"]
+        parts += ["--shapenet SHAPENET_DIR", f"--categories {shlex.quote(','.join(names))}"]
     elif kind == "meshes":
-        parts += ["--meshes MESH_DIR", f"--category {names[0] if names else 'NAME'}", f"--up {source.get('up', 'y')}",
+        parts += ["--meshes MESH_DIR", f"--category {shlex.quote(names[0]) if names else 'NAME'}",
+                  f"--up {source.get('up', 'y')}",
                   f"--front {source.get('front', '-z')}"]
     elif kind == "bop":
         parts += ["--bop BOP_DIR"] + (["--per-object"] if len(names) > 1 else [])
@@ -404,7 +406,10 @@ def render(meta: dict, records: list[dict], *, layout: str = "out", coverage_val
               "Category-Specific Shape Reconstruction\" (X-NOCS, NeurIPS 2019). Made with "
               f"shapenetcoco {generator.get('version', '?')}, data format "
               f"`{meta.get('format', contract.FORMAT)}`.", "", "## Contents", "", *counts_table(records), ""]
-    lines += [*(extra or []), "Files of each view (`<split>/<synset>/<model_id>/`):", "", *_maps_lines(), ""]
+    where = ("Files of each view (`<split>/<synset>/<model_id>/`):" if layout in ("out", "xnocs") else
+             "The maps and records of each sample come from these files of each view of the dataset (the "
+             "names are the same):")
+    lines += [*(extra or []), where, "", *_maps_lines(), ""]
     lines += ["## Camera", "", *camera_lines(meta), ""]
     versions = meta.get("versions") or {}
     completion = meta.get("completion") or {}
