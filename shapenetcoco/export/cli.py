@@ -80,7 +80,7 @@ def run_export(out: Path, dest: Path, fmt: str, shard_size: str | None = None, s
     return record
 
 
-@click.command("export", short_help="Export a dataset as webdataset shards, Parquet files or the X-NOCS layout.")
+@click.command("export", short_help="Export as webdataset shards, Parquet or the X-NOCS layout.")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.argument("dest", type=click.Path(path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(FORMATS), required=True,
