@@ -19,6 +19,15 @@ Checks (docs/accuracy.md gives each tolerance and the measurement behind it):
   mesh surface (one-way Chamfer x100; the paper's two-way figure is reported; the mesh
   from the dataset's sources/, ``--meshes`` or the recorded path).
 
+What a run covers: every check on every pixel of every view of every instance, in one process
+per usable core (``--workers auto``), except where it says otherwise on its summary line and in
+``--json``: a panorama background is compared at ``--background-pixels`` seeded pixels of each
+view first (the whole image wherever one of them differs: ``verify/background.py``), and
+``--sample N|FRACTION --seed S`` checks a seeded subset of the instances in full, the others
+for structure, hashes and record only (``--unsampled hashes``) or not at all (``skip``), named
+as not checked (docs/accuracy.md, "Sampled checks"). The summary gives the bytes hashed per
+second.
+
 Paths read from the manifest are data: one that leads out of OUT, or names anything but a
 regular file, is a problem line and is never opened. An error no check foresaw ends the
 checks of its instance with one problem line, never the whole run.
@@ -224,6 +233,8 @@ def command(out, quick, json_path, workers_text, sample_text, seed, unsampled, p
         summary += (f"; sampled {len(report.sample.chosen)} of {report.sample.total} instances "
                     f"({report.sample.given()}), the other {rest} "
                     + ("left out" if report.sample.unsampled == SKIP else "for structure, hashes and record only"))
+    elif report.sample is not None and report.sample.size is not None:
+        summary += f"; --sample {report.sample.size}: all {report.sample.total} instances checked in full"
     covered = report.coverage_text()
     if covered:
         summary += "; " + "; ".join(covered)

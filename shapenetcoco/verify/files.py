@@ -17,7 +17,7 @@ import hashlib
 import os
 import stat
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 BLOCK = 1 << 20  # streaming hash block
@@ -60,6 +60,7 @@ class Hasher:
     files: int = 0
     bytes: int = 0
     seconds: float = 0.0
+    _buffer: memoryview | None = field(default=None, repr=False, compare=False)  # one block, reused
 
     def file(self, path: Path) -> str:
         """The sha256 of regular file ``path``, streamed (NotRegular for anything else)."""
@@ -68,16 +69,13 @@ class Hasher:
         fd = _open(path)
         n = 0
         try:
-            with os.fdopen(fd, "rb", buffering=0) as f:
-                fd = -1
-                buf = bytearray(BLOCK)
-                view = memoryview(buf)
-                while k := f.readinto(buf):
-                    h.update(view[:k])
-                    n += k
+            if self._buffer is None:
+                self._buffer = memoryview(bytearray(BLOCK))
+            while k := os.readv(fd, [self._buffer]):
+                h.update(self._buffer[:k])
+                n += k
         finally:
-            if fd >= 0:
-                os.close(fd)
+            os.close(fd)
         self._count(n, start)
         return h.hexdigest()
 
