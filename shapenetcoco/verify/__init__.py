@@ -77,6 +77,14 @@ def _check_one(args):
     return check_instance(out, reading_record(record), meta, quick, tol, mesh_root, scope)
 
 
+def _size(record: dict) -> int:
+    """The bytes of an instance's files as its manifest line lists them (0 where it cannot say)."""
+    try:
+        return sum(int(info.get("bytes", 0)) for info in record["files"].values() if isinstance(info, dict))
+    except (AttributeError, TypeError, ValueError):
+        return 0
+
+
 def verify(out: Path, quick: bool = False, workers: int | None = 1, progress: bool = True,
            *, tol: Tolerances = Tolerances(), mesh_root: str | None = None, strict: bool = False,
            sample: int | float | None = None, seed: int = 0, unsampled: str = HASHES,
@@ -119,10 +127,15 @@ def verify(out: Path, quick: bool = False, workers: int | None = 1, progress: bo
     report.workers = workers = auto_workers(len(tasks)) if workers is None else workers
     bar = tqdm(total=len(tasks), unit="inst", desc="verify", disable=not progress, file=sys.stderr)
     if workers > 1 and len(tasks) > 1:
+        # the largest instances first (their files' bytes: what the checks decode), so that the
+        # processes finish together; the report keeps the manifest's order
+        order = sorted(range(len(tasks)), key=lambda i: -_size(tasks[i][1]))
+        results: list = [None] * len(tasks)
         with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
-            for result in pool.map(_check_one, tasks):
-                report.instances.append(result)
+            for i, result in zip(order, pool.map(_check_one, [tasks[i] for i in order])):
+                results[i] = result
                 bar.update(1)
+        report.instances.extend(results)
     else:
         for task in tasks:
             report.instances.append(_check_one(task))
