@@ -192,6 +192,28 @@ def test_loss_ignores_pixels_outside_the_mask():
     assert float(losses.mask_l2_loss(s, t)[0]) == pytest.approx(0.7 * np.log(2), abs=1e-6)
 
 
+def test_loss_without_the_peel_ignores_its_channels():
+    """--no-peel (Table 1's NOCS+Mask row): the peeled colour's channels change neither loss nor
+    get a gradient; the other terms are those of the full loss."""
+    t = _target()
+    p = _perfect(t)
+    p[:, NOCS_00] += 0.1
+    q = p.clone()
+    q[:, PEEL] += 5.0
+    for name in losses.LOSSES:
+        full, no_peel = losses.get(name), losses.get(name, peel=False)
+        assert float(full(q, t)[0]) > float(full(p, t)[0]) + 1.0          # the full loss counts them
+        assert float(no_peel(q, t)[0]) == float(no_peel(p, t)[0])
+        total, parts = no_peel(p, t)
+        assert "l2_peel" not in parts
+        assert float(total) == pytest.approx(float(full(p, t)[0]) - full(p, t)[1]["l2_peel"] *
+                                             (losses.W_L2 if name == "mask-l2" else 1.0), abs=1e-6)
+        r = q.clone().requires_grad_(True)
+        no_peel(r, t)[0].backward()
+        assert float(r.grad[:, PEEL].abs().max()) == 0.0 and float(r.grad[:, NOCS_00].abs().max()) > 0.0
+    assert TrainConfig(data="d", out="o").peel is True
+
+
 def test_loss_gradient_finite_at_zero_error():
     t = _target()
     p = _perfect(t).requires_grad_(True)

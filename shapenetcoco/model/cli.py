@@ -75,7 +75,10 @@ def command() -> None:
 @click.option("--width-mult", type=float, default=1.0, show_default=True,
               help="Channel multiplier of SegNet (1: 64-128-256-512-512; 0.25 for a CPU model).")
 @click.option("--loss", type=click.Choice(["mask-l2", "l2"]), default="mask-l2", show_default=True,
-              help="The paper's 0.7 BCE mask + 0.3 masked L2, or the plain L2.")
+              help="The paper's 0.7 BCE mask + 0.3 masked L2, or the plain L2 (no mask predicted).")
+@click.option("--no-peel", is_flag=True,
+              help="Do not predict the peeled colour (its L2 term left out of the loss): the Output column of "
+                   "the paper's Table 1 (L2: NOCS+Peel, L2+Mask: NOCS+Mask with --no-peel, NOCS+Mask+Peel).")
 @click.option("--source", type=click.Choice(["exr", "png"]), default="exr", show_default=True,
               help="Targets from Layers.exr floats or the 8-bit PNGs.")
 @click.option("--limit", type=int, help="At most N training instances.")
@@ -96,7 +99,7 @@ def command() -> None:
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:1 ...")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def train(data, out, category, mode, views, variable, size, epochs, batch_size, lr, seed, width_mult, loss,
-          source, limit, first_views, init_from, pe, alpha_init, pe_at, running_bn, save_every, device,
+          no_peel, source, limit, first_views, init_from, pe, alpha_init, pe_at, running_bn, save_every, device,
           no_progress):
     """Train on DATA's train split (validation loss on its val split), resumable."""
     _need_torch("train")
@@ -118,7 +121,7 @@ def train(data, out, category, mode, views, variable, size, epochs, batch_size, 
         batch_size = 2 if mode == "single" else 1
     cfg = TrainConfig(data=str(data), out=str(out), category=category, mode=mode, views=views,
                       variable=variable, width_px=wh[0], height_px=wh[1], epochs=epochs, batch_size=batch_size,
-                      lr=lr, seed=seed, width=width_mult, loss=loss, source=source, limit=limit, device=device,
+                      lr=lr, seed=seed, width=width_mult, loss=loss, peel=not no_peel, source=source, limit=limit, device=device,
                       progress=not no_progress, save_every=save_every, pool_views=first_views,
                       init=None if init_from is None else str(init_from), pe=pe, alpha_init=alpha_init, pe_at=pe_at,
                       set_norm=not running_bn)

@@ -8,9 +8,14 @@ mask add nothing to its L2 term. ``l2_loss``: the plain L2 of the paper's
 Table 1, ``(1/n) sum ||y - y_hat||_2`` over all n pixels for both NOCS maps
 and the peeled colour (masks not predicted). Both take (N, 11, H, W) or
 (B, V, 11, H, W) predictions (masks as logits) and return (total, parts).
+
+``peel=False`` leaves the peeled colour out of either loss (Table 1's "NOCS+Mask" row): the
+network still has the three channels, untrained, and nothing reads them.
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.nn.functional as F
@@ -61,20 +66,20 @@ def mask_l2_loss(pred: torch.Tensor, target: torch.Tensor, w_mask: float = W_MAS
     return total, parts
 
 
-def l2_loss(pred: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+def l2_loss(pred: torch.Tensor, target: torch.Tensor, peel: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
     pred, target = _flat(pred, target)
     parts = {}
     total = pred.new_zeros(())
-    for name, ch in (("00", NOCS_00), ("01", NOCS_01), ("peel", PEEL)):
+    for name, ch in (("00", NOCS_00), ("01", NOCS_01), ("peel", PEEL))[:3 if peel else 2]:
         l2 = pixel_norm(pred[:, ch] - target[:, ch]).mean()
         total = total + l2
         parts[f"l2_{name}"] = float(l2.detach())
     return total, parts
 
 
-def get(name: str):
-    if name == "mask-l2":
-        return mask_l2_loss
-    if name == "l2":
-        return l2_loss
+def get(name: str, peel: bool = True):
+    """The loss ``name`` (:data:`LOSSES`), with or without the peeled colour's term."""
+    if name in ("mask-l2", "l2"):
+        fn = mask_l2_loss if name == "mask-l2" else l2_loss
+        return fn if peel else functools.partial(fn, peel=False)
     raise ValueError(f"loss must be one of {LOSSES}, got {name!r}")

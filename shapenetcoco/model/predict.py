@@ -7,7 +7,8 @@ one set. Written to OUT, per image ``<stem>``:
 
 - ``<stem>_NOXRayTL_00.png``, ``<stem>_NOXRayTL_01.png``: 8-bit NOCS of both layers
   where the mask probability exceeds the threshold, white elsewhere (the data
-  contract's encoding), ``<stem>_Color_01.png``: the peeled colour;
+  contract's encoding), ``<stem>_Color_01.png``: the peeled colour (not for a run trained with
+  ``--no-peel``);
 - ``<stem>_maps.npz``: the float maps, ``nocs_00``/``nocs_01``/``peel`` (3, H, W),
   ``mask_00``/``mask_01`` (H, W) probabilities;
 
@@ -83,7 +84,8 @@ def predict_folder(checkpoint: str | Path, images: str | Path, out: str | Path, 
         fg01 = foreground(p, "01", threshold, cfg["loss"])
         _png(p[NOCS_00], fg00).save(out / f"{path.stem}_NOXRayTL_00.png")
         _png(p[NOCS_01], fg01).save(out / f"{path.stem}_NOXRayTL_01.png")
-        _png(p[PEEL], fg01).save(out / f"{path.stem}_Color_01.png")
+        if cfg.get("peel", True):  # a run trained without the peeled colour has no colour to give
+            _png(p[PEEL], fg01).save(out / f"{path.stem}_Color_01.png")
         np.savez_compressed(out / f"{path.stem}_maps.npz", nocs_00=p[NOCS_00], nocs_01=p[NOCS_01],
                             peel=p[PEEL], mask_00=p[MASK_00], mask_01=p[MASK_01])
         pts, cols = readout(p, threshold, cfg["loss"], colours=im)

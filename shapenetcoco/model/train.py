@@ -53,6 +53,7 @@ class TrainConfig:
     seed: int = 0
     width: float = 1.0            # channel multiplier of SegNet (0.25: a small CPU model)
     loss: str = "mask-l2"         # mask-l2 | l2
+    peel: bool = True             # predict the peeled colour (its L2 term in the loss); False: Table 1's NOCS+Mask
     source: str = "exr"           # exr | png
     limit: int | None = None      # at most N training instances (quick runs, over-fitting)
     device: str = "auto"
@@ -262,7 +263,7 @@ def train(cfg: TrainConfig, echo=print) -> dict:
     train_instances = training_instances(cfg)
     loader = make_loader(cfg, "train", shuffle=True, instances=train_instances)
     val = make_loader(cfg, "val", shuffle=False)
-    loss_fn = losses.get(cfg.loss)
+    loss_fn = losses.get(cfg.loss, peel=cfg.peel)
     echo(f"training {cfg.mode}-view SegNet (width x{cfg.width}, {nets.count_parameters(model):,} parameters) "
          f"on {len(loader.dataset)} {'views' if cfg.mode == 'single' else 'instances'} at "
          f"{cfg.width_px}x{cfg.height_px}, {device}")
