@@ -758,7 +758,7 @@ def test_panorama_at_pixels_equals_the_whole_background():
     """verify's projection at chosen pixels gives what BundledPanoramas.load gives there (up to
     load's own run-to-run float32 rounding where it supersamples), at magnified and minified sizes."""
     from shapenetcoco.sources.backgrounds import BundledPanoramas, panoramas, projection
-    from shapenetcoco.verify.background import panorama_at, project_at
+    from shapenetcoco.verify.background import panorama_at
 
     source = BundledPanoramas()
     rng = np.random.default_rng(0)
@@ -773,7 +773,7 @@ def test_panorama_at_pixels_equals_the_whole_background():
             pano = panoramas._read_panorama(str(source._path(spec)))
             R = source.camera_to_panorama(spec)
             v, u = np.mgrid[0:height, 0:width]
-            every = project_at(pano, *spec["camera"], u.ravel(), v.ravel(), R).reshape(height, width, 3)
+            every = projection.project_pixels(pano, *spec["camera"], u.ravel(), v.ravel(), R).reshape(height, width, 3)
             assert np.abs(every - projection.project_panorama(pano, *spec["camera"], width, height, R)).max() < 1e-5
     with pytest.raises(Exception):  # a spec load refuses is refused the same way
         panorama_at(source, dict(spec, path="../escape.exr"), 32, 24, rows[:3] % 24, cols[:3] % 32)

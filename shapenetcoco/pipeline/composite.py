@@ -68,10 +68,19 @@ def read_view(raw_dir: Path, index: int, layers: int) -> dict:
     return maps
 
 
-def composite(rgb: np.ndarray, alpha: np.ndarray, background: np.ndarray | None) -> np.ndarray:
-    """(H, W, 3) uint8 sRGB of premultiplied linear ``rgb`` over a linear background (white if None)."""
-    bg = np.ones_like(rgb) if background is None else background.astype(np.float32)
-    linear = rgb + bg * (1.0 - np.clip(alpha, 0.0, 1.0))[..., None]
+def composite(rgb: np.ndarray, alpha: np.ndarray, background) -> np.ndarray:
+    """(H, W, 3) uint8 sRGB of premultiplied linear ``rgb`` over a linear background: an
+    (H, W, 3) array, a ``DeferredBackground`` (made only where ``alpha < 1``: where the object
+    covers a pixel the background adds ``bg * 0``, so the result is the same bit for bit) or
+    None (white)."""
+    a = np.clip(alpha, 0.0, 1.0)
+    if background is None or isinstance(background, np.ndarray):
+        bg = np.ones_like(rgb) if background is None else background.astype(np.float32)
+        linear = rgb + bg * (1.0 - a)[..., None]
+    else:
+        rows, cols = np.nonzero(a < 1.0)
+        linear = rgb.copy()
+        linear[rows, cols] = rgb[rows, cols] + background.at(rows, cols) * (1.0 - a[rows, cols])[:, None]
     return to_uint8(linear_to_srgb(np.clip(linear, 0.0, 1.0)))
 
 
@@ -103,7 +112,7 @@ def save_png(path: Path, array: np.ndarray) -> None:
 
 
 def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
-               background: np.ndarray | None, *, half: bool = False, all_layers: bool = False) -> list[Path]:
+               background, *, half: bool = False, all_layers: bool = False) -> list[Path]:
     """Write the ``contract.VIEW_FILES`` of one view into ``out_dir``; returns their paths."""
     index = view["index"]
     layers = int(job["render"]["layers"])

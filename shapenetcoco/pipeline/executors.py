@@ -12,6 +12,7 @@ renames them, so an instance is complete or absent as with the local pool.
 from __future__ import annotations
 
 import os
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Callable
 from .build import Built, BuildSpec, RemoteError, build_instance, failure_reason
 from ..errors import ArgError
 from . import limits
-from .blender import WorkerProcess
+from .blender import RenderError, WorkerProcess
 from .settings import RunSettings
 from ..sources.items import MeshItem
 
@@ -28,30 +29,76 @@ EXECUTORS = ("local", "ray")  # --executor
 OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 
 
+#: Driver threads per Blender worker: while one thread's instance renders, another prepares
+#: the next (mesh, plan, backgrounds) and composites the last, so the worker never waits for
+#: the driver (benchmarks/README.md, "Throughput").
+THREADS_PER_WORKER = 2
+
+
+class WorkerPool:
+    """Up to ``size`` long-lived Blender workers, lent to the driver threads one job at a time.
+
+    It has the interface ``build.build_instance`` uses of a worker: ``run(job_path, timeout)``
+    and ``memory_limit_mb``. A worker is started on first need; a thread that finds every
+    worker busy waits for one (in short waits, so that ``interrupt`` frees it at once)."""
+
+    def __init__(self, size: int, make: Callable[[int], WorkerProcess], memory_limit_mb: int | None):
+        self.size, self.make, self.memory_limit_mb = max(1, size), make, memory_limit_mb
+        self.procs: list[WorkerProcess] = []
+        self.free: queue.SimpleQueue[WorkerProcess] = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.interrupted = False
+
+    def _take(self) -> WorkerProcess:
+        with self.lock:
+            if self.free.empty() and len(self.procs) < self.size:
+                proc = self.make(len(self.procs))
+                self.procs.append(proc)
+                return proc
+        while True:
+            if self.interrupted:
+                raise RenderError("the run was interrupted")
+            try:
+                return self.free.get(timeout=0.25)
+            except queue.Empty:
+                continue
+
+    def run(self, job_path: Path, timeout: float) -> dict:
+        proc = self._take()
+        try:
+            return proc.run(job_path, timeout)
+        finally:
+            self.free.put(proc)
+
+    def interrupt(self) -> None:
+        self.interrupted = True
+        for proc in list(self.procs):
+            proc.interrupt()
+
+    def close(self) -> None:
+        for proc in list(self.procs):
+            proc.close()
+
+
 class LocalExecutor:
-    """``workers`` threads, each driving its own long-lived Blender process."""
+    """``workers`` long-lived Blender processes, fed by ``THREADS_PER_WORKER`` driver threads
+    each (``WorkerPool``)."""
 
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
                  gpus: list[int] | None = None, *, pin: bool = True):
         self.workers, self.threads, self.memory_limit_mb = workers, threads, memory_limit_mb
         self.pin_cores = pin_count(workers, threads) if pin else 0  # cores each worker claims; 0: unpinned
         self.log_dir, self.gpus = Path(log_dir), gpus or []
-        self.local = threading.local()
-        self.procs: list[WorkerProcess] = []
-        self.lock = threading.Lock()
+        self.pool = WorkerPool(workers, self._make_worker, memory_limit_mb)
 
-    def worker(self) -> WorkerProcess:
-        proc = getattr(self.local, "proc", None)
-        if proc is None:
-            with self.lock:
-                index = len(self.procs)
-                gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
-                proc = WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
-                                     memory_limit_mb=self.memory_limit_mb, gpu=gpu,
-                                     pin_cores=self.pin_cores)
-                self.procs.append(proc)
-            self.local.proc = proc
-        return proc
+    @property
+    def procs(self) -> list[WorkerProcess]:
+        return self.pool.procs
+
+    def _make_worker(self, index: int) -> WorkerProcess:
+        gpu = self.gpus[index % len(self.gpus)] if self.gpus else None
+        return WorkerProcess(self.log_dir / f"worker{index}.log", threads=self.threads,
+                             memory_limit_mb=self.memory_limit_mb, gpu=gpu, pin_cores=self.pin_cores)
 
     def run(self, spec: BuildSpec, items: list[MeshItem], on_result: OnResult, stop: Callable[[], bool],
             warn: Callable[[str], None] = lambda message: None) -> None:
@@ -59,12 +106,13 @@ class LocalExecutor:
         at once, report nothing more (an interrupted instance is neither made nor failed) and
         re-raise."""
         self.interrupted = False
+        self.pool = WorkerPool(self.workers, self._make_worker, self.memory_limit_mb)
 
         def task(item: MeshItem) -> None:
             if stop() or self.interrupted:
                 return
             try:
-                built = build_instance(spec, item, self.worker(), warn)
+                built = build_instance(spec, item, self.pool, warn)
             except Exception as exc:  # every failure goes back to the driver
                 if not self.interrupted:
                     on_result(item, None, exc)
@@ -73,11 +121,12 @@ class LocalExecutor:
                     on_result(item, built, None)
 
         try:
-            if self.workers <= 1:
+            threads = min(len(items), max(1, self.workers) * THREADS_PER_WORKER)
+            if threads <= 1:
                 for item in items:
                     task(item)
             else:
-                pool = ThreadPoolExecutor(max_workers=self.workers)
+                pool = ThreadPoolExecutor(max_workers=threads)
                 try:
                     pending = {pool.submit(task, item) for item in items}
                     while pending:  # short waits: a signal reaches this thread at once
@@ -91,16 +140,14 @@ class LocalExecutor:
             self.interrupt()
             raise
         finally:
-            for proc in self.procs:
-                proc.close()
+            self.pool.close()
             limits.close_all()  # the mesh-preparing helpers of this run's threads
 
     def interrupt(self) -> None:
         """Stop reporting results and kill every Blender worker's process group, and every
         mesh-preparing helper, now."""
         self.interrupted = True
-        for proc in self.procs:
-            proc.interrupt()
+        self.pool.interrupt()
         limits.close_all()
 
 

@@ -99,7 +99,8 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
     Returns (job, views_meta, backgrounds) where views_meta[i] holds the
     sampled azimuth/elevation/distance, the background spec ({"kind": "white"} for
     white) and the view's warnings (a list, empty when none), all JSON-able,
-    and backgrounds[i] is the (H, W, 3) float32 linear background or None.
+    and backgrounds[i] is the view's background (a ``DeferredBackground``: made at the
+    composite, where the object leaves it uncovered) or None (white).
     """
     intr = settings.intrinsics
     bg_rng = stream(int(settings.seed), item.key, "backgrounds")
@@ -112,7 +113,8 @@ def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_
         view_meta = {k: cam[k] for k in ("azimuth", "elevation", "distance", "distance_normalised")}
         image, view_meta["background"], view_meta["warnings"] = None, {"kind": "white"}, []
         if background is not None:
-            spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height, intrinsics=intr)
+            spec, image, warnings = background.choose_loaded(bg_rng, intr.width, intr.height, intrinsics=intr,
+                                                                 defer=True)
             view_meta["background"] = spec
             view_meta["warnings"] = list(warnings)
         view_meta["lighting"] = {"mode": "camera", "lights": len(cam["lights"])}

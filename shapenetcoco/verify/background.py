@@ -66,66 +66,17 @@ def open_background(meta: dict, record: dict):
     return _SOURCES[key]
 
 
-def project_at(pano: np.ndarray, fx: float, fy: float, cx: float, cy: float, u: np.ndarray, v: np.ndarray,
-               R: np.ndarray, max_supersample: int | None = None) -> np.ndarray:
-    """``(n, C)``: :func:`~shapenetcoco.sources.backgrounds.projection.project_panorama` at the
-    pixel centres ``(u, v)`` (columns, rows) only: the same rays, footprints, sub-pixel grids and
-    clamped Catmull-Rom samples, computed for those pixels."""
-    from ..sources.backgrounds import projection
-    from ..sources.backgrounds.resample import sample_clamped
-
-    if max_supersample is None:
-        max_supersample = projection.MAX_SUPERSAMPLE
-    pano = np.ascontiguousarray(pano, dtype=np.float32)
-    ph, pw, nc = pano.shape
-    R = np.asarray(R, dtype=np.float64)
-    u, v = np.asarray(u, dtype=np.float32).ravel(), np.asarray(v, dtype=np.float32).ravel()
-    rays = projection.pixel_rays(u, v, fx, fy, cx, cy, R)
-    n = np.ceil(projection._footprint(rays, R[:, 0] / fx, R[:, 1] / fy, pw, ph) - 1e-9)
-    n = np.clip(n, 1, max(1, int(max_supersample))).astype(np.int64)
-    out = np.empty((u.size, nc), dtype=np.float32)
-    one = n == 1
-    if one.any():
-        col, row = projection.directions_to_pixels(rays[one], pw, ph)
-        out[one] = sample_clamped(pano, col, row, wrap_x=True)
-    for k in np.unique(n[~one]):
-        sel = np.flatnonzero(n == k)
-        offsets = (np.arange(k) + 0.5) / k - 0.5
-        acc = np.zeros((sel.size, nc), dtype=np.float32)
-        for oy in offsets:
-            for ox in offsets:
-                col, row = projection.directions_to_pixels(
-                    projection.pixel_rays(u[sel] + ox, v[sel] + oy, fx, fy, cx, cy, R), pw, ph)
-                acc += sample_clamped(pano, col, row, wrap_x=True)
-        out[sel] = acc / np.float32(k * k)
-    return out
-
-
 def panorama_at(source, spec, width: int, height: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
     """``(n, 3)`` float32: :meth:`BundledPanoramas.load(spec, width, height)
-    <shapenetcoco.sources.backgrounds.BundledPanoramas.load>` at pixels ``(rows, cols)`` only,
-    or None where ``source`` is not a panorama source (its backgrounds are loaded whole).
+    <shapenetcoco.sources.backgrounds.BundledPanoramas.load>` at pixels ``(rows, cols)`` only
+    (:meth:`~shapenetcoco.sources.backgrounds.BundledPanoramas.load_at`), or None where
+    ``source`` is not a panorama source or the spec has no camera (its backgrounds are loaded
+    whole)."""
+    from ..sources.backgrounds import panoramas
 
-    The spec is first checked by ``load`` itself at one pixel (so a spec that ``load``
-    refuses raises the same error here); then the projection, exposure and highlight shoulder
-    of ``load`` run on the given pixels."""
-    from ..sources.backgrounds import panoramas, projection
-
-    if not isinstance(source, panoramas.BundledPanoramas):
+    if not isinstance(source, panoramas.BundledPanoramas) or spec.get("camera") is None:
         return None
-    if spec.get("camera") is not None:
-        source.load(spec, 1, 1)  # every check of the spec, at the cost of one pixel
-        fx, fy, cx, cy = panoramas._numbers(spec, "camera", 4)
-    else:  # the default camera depends on the size: checked at the real size (as rare as old datasets)
-        return None
-    path = source._path(spec)
-    pano = panoramas._read_panorama(str(path))
-    R = source.camera_to_panorama(spec)
-    exposure = (panoramas._numbers(spec, "exposure") if spec.get("exposure") is not None
-                else panoramas._cached_exposure(str(path)))
-    out = project_at(pano, fx, fy, cx, cy, cols, rows, R, projection.MAX_SUPERSAMPLE)
-    out *= np.float32(exposure)
-    return np.clip(panoramas.highlight_shoulder(out), 0.0, 1.0).astype(np.float32, copy=False)
+    return source.load_at(spec, width, height, rows, cols)
 
 
 def to_srgb8(linear: np.ndarray) -> np.ndarray:

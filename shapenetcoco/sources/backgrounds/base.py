@@ -14,7 +14,7 @@ import math
 import re
 import threading
 from pathlib import Path, PurePosixPath
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from ...errors import UserError
@@ -111,6 +111,29 @@ class PhotoNote(str):
 # ----------------------------------------------------------------------------
 # helpers
 # ----------------------------------------------------------------------------
+
+
+class DeferredBackground:
+    """A view's background, made when it is needed: ``at(rows, cols)`` gives the ``(n, 3)``
+    float32 linear values of those pixels (integer arrays of one length), ``full()`` the whole
+    ``(height, width, 3)`` image. The composite asks only for the pixels the object does not
+    cover (``pipeline.composite.composite``), so a panorama is projected there alone."""
+
+    def __init__(self, width: int, height: int, at: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.width, self.height, self._at = int(width), int(height), at
+
+    @classmethod
+    def of(cls, image: np.ndarray) -> "DeferredBackground":
+        """An image already made (a photo, decoded and resized whole)."""
+        image = np.asarray(image, dtype=np.float32)
+        return cls(image.shape[1], image.shape[0], lambda rows, cols: image[rows, cols])
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return self._at(np.asarray(rows), np.asarray(cols))
+
+    def full(self) -> np.ndarray:
+        v, u = np.mgrid[0:self.height, 0:self.width]
+        return self.at(v.ravel(), u.ravel()).reshape(self.height, self.width, -1)
 
 
 def _check_size(width: int, height: int) -> tuple[int, int]:
@@ -224,6 +247,11 @@ class BackgroundSource(abc.ABC):
         """
         ...
 
+    def deferred(self, spec: Mapping[str, Any], width: int, height: int) -> DeferredBackground:
+        """The background of ``spec`` for the composite (:class:`DeferredBackground`); a source
+        that can make chosen pixels alone (panoramas) defers the work, others load now."""
+        return DeferredBackground.of(self.load(spec, width, height))
+
     def load_warnings(self, spec: Mapping[str, Any], width: int, height: int) -> list[str]:
         """Warnings about a spec that loads (e.g. a photo upscaled to the output); none by default."""
         return []
@@ -253,8 +281,9 @@ class BackgroundSource(abc.ABC):
         return state
 
     def choose_loaded(
-        self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20, *, intrinsics: Any = None
-    ) -> tuple[dict, np.ndarray, list[str]]:
+        self, rng: np.random.Generator, width: int, height: int, max_tries: int = 20, *, intrinsics: Any = None,
+        defer: bool = False,
+    ) -> tuple[dict, np.ndarray | DeferredBackground, list[str]]:
         """Choose and load, skipping unusable images.
 
         Draws specs with :meth:`choose` (resolved for ``width x height`` and
@@ -264,7 +293,8 @@ class BackgroundSource(abc.ABC):
         ``rng``'s state.  Returns
         ``(spec, image, warnings)`` with ``image`` of shape ``(height, width,
         3)`` float32 linear RGB in [0, 1], equal to ``load(spec, width,
-        height)``.  Raises :class:`BackgroundError` if ``max_tries`` attempts
+        height)`` (with ``defer``: a :class:`DeferredBackground` of it, the spec checked
+        as ``load`` checks it).  Raises :class:`BackgroundError` if ``max_tries`` attempts
         all fail.
         """
         width, height = _check_size(width, height)
@@ -273,7 +303,7 @@ class BackgroundSource(abc.ABC):
             spec = self.choose(rng, width, height, intrinsics=intrinsics)
             photo = str(spec.get("path", spec.get("kind")))
             try:
-                image = self.load(spec, width, height)
+                image = self.deferred(spec, width, height) if defer else self.load(spec, width, height)
             except BackgroundError as exc:
                 problems.append(PhotoNote(f"skipped background {photo!r}: {exc}", photo))
                 continue

@@ -70,11 +70,12 @@ from .base import (
     PANORAMA_TARGET_MEDIAN,
     BackgroundError,
     BackgroundSource,
+    DeferredBackground,
     _check_kind,
     _check_size,
     _safe_relpath,
 )
-from .projection import camera_to_panorama, default_camera, project_panorama
+from .projection import camera_to_panorama, default_camera, project_panorama, project_pixels
 
 
 def _version_key(p: str) -> tuple:
@@ -317,11 +318,9 @@ class BundledPanoramas(BackgroundSource):
         strength = float(spec["exposure"]) if spec.get("exposure") is not None else _cached_exposure(str(path))
         return {"path": str(path), "rotation": rotation.tolist(), "strength": strength}
 
-    def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
-        """Project, expose and shoulder a panorama.
-
-        Returns ``(height, width, 3)`` float32 linear RGB in [0, 1).
-        """
+    def _resolved(self, spec: Mapping[str, Any], width: int, height: int):
+        """What :meth:`load` projects for ``spec``, every check done: ``(pano, (fx, fy, cx, cy),
+        R, exposure)``."""
         _check_kind(spec, self.kind)
         width, height = _check_size(width, height)
         path = self._path(spec)
@@ -345,6 +344,31 @@ class BundledPanoramas(BackgroundSource):
                 raise ValueError(f"exposure must be positive, got {exposure!r}")
         except (ValueError, BackgroundError) as exc:
             raise BackgroundError(f"bad background spec for HDR panorama {path}: {exc}") from None
-        out = project_panorama(pano, fx, fy, cx, cy, width, height, R)
+        return pano, (fx, fy, cx, cy), R, exposure
+
+    def load(self, spec: Mapping[str, Any], width: int, height: int) -> np.ndarray:
+        """Project, expose and shoulder a panorama.
+
+        Returns ``(height, width, 3)`` float32 linear RGB in [0, 1).
+        """
+        pano, camera, R, exposure = self._resolved(spec, width, height)
+        out = project_panorama(pano, *camera, int(width), int(height), R)
         out *= np.float32(exposure)
         return np.ascontiguousarray(np.clip(highlight_shoulder(out), 0.0, 1.0), dtype=np.float32)
+
+    def load_at(self, spec: Mapping[str, Any], width: int, height: int, rows, cols) -> np.ndarray:
+        """``load(spec, width, height)[rows, cols]``, bit for bit, computed for those pixels only.
+
+        ``rows``, ``cols``: same-length integer arrays. Returns ``(n, 3)`` float32.
+        """
+        pano, camera, R, exposure = self._resolved(spec, width, height)
+        rows, cols = np.asarray(rows).ravel(), np.asarray(cols).ravel()
+        out = project_pixels(pano, *camera, cols.astype(np.float32), rows.astype(np.float32), R)
+        out *= np.float32(exposure)
+        return np.clip(highlight_shoulder(out), 0.0, 1.0).astype(np.float32, copy=False)
+
+    def deferred(self, spec: Mapping[str, Any], width: int, height: int) -> "DeferredBackground":
+        """The background of ``spec``, checked now and projected when the composite asks for
+        its uncovered pixels (:class:`~.base.DeferredBackground`)."""
+        self._resolved(spec, width, height)
+        return DeferredBackground(width, height, lambda rows, cols: self.load_at(spec, width, height, rows, cols))

@@ -181,12 +181,23 @@ def project_panorama(pano: np.ndarray, fx: float, fy: float, cx: float, cy: floa
     (or a mean of such samples), so it lies within the range of the source
     pixels it comes from.
     """
+    width, height = int(width), int(height)
+    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
+    out = project_pixels(pano, fx, fy, cx, cy, u.ravel(), v.ravel(), R, max_supersample=max_supersample)
+    return out.reshape(height, width, out.shape[1])
+
+
+def project_pixels(pano: np.ndarray, fx: float, fy: float, cx: float, cy: float, u: np.ndarray,
+                   v: np.ndarray, R: np.ndarray, *, max_supersample: int = MAX_SUPERSAMPLE) -> np.ndarray:
+    """:func:`project_panorama` at the pixel centres ``(u, v)`` (columns, rows; any shape,
+    flattened) only: the same rays, footprints, sub-pixel grids and clamped Catmull-Rom samples,
+    so each value equals the whole image's at that pixel, bit for bit. Returns ``(n, C)``
+    float32. The generator projects only the pixels its object leaves uncovered, and verify
+    its sampled ones."""
     pano = np.ascontiguousarray(pano, dtype=np.float32)
     ph, pw, nc = pano.shape
-    width, height = int(width), int(height)
     R = np.asarray(R, dtype=np.float64)
-    v, u = np.mgrid[0:height, 0:width].astype(np.float32)
-    u, v = u.ravel(), v.ravel()
+    u, v = np.asarray(u, dtype=np.float32).ravel(), np.asarray(v, dtype=np.float32).ravel()
     rays = pixel_rays(u, v, fx, fy, cx, cy, R)
     n = np.ceil(_footprint(rays, R[:, 0] / fx, R[:, 1] / fy, pw, ph) - 1e-9)
     n = np.clip(n, 1, max(1, int(max_supersample))).astype(np.int64)
@@ -207,4 +218,4 @@ def project_panorama(pano: np.ndarray, fx: float, fy: float, cx: float, cy: floa
                 col, row = directions_to_pixels(pixel_rays(u[sel] + ox, v[sel] + oy, fx, fy, cx, cy, R), pw, ph)
                 acc += sample_clamped(pano, col, row, wrap_x=True)
         out[sel] = acc / np.float32(k * k)
-    return out.reshape(height, width, nc)
+    return out

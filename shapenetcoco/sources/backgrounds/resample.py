@@ -77,13 +77,26 @@ def sample_clamped(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool =
     flat = np.ascontiguousarray(img, dtype=np.float32).reshape(h * w, c)
     x = np.asarray(x, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()
+    out = np.empty((x.size, c), dtype=np.float32)
+    # in blocks whose temporaries stay in the CPU's cache (each value is computed alone: the
+    # result does not depend on the block size)
+    for start in range(0, x.size, _BLOCK):
+        stop = start + _BLOCK
+        out[start:stop] = _sample_block(flat, w, h, x[start:stop], y[start:stop], wrap_x)
+    return out
+
+
+_BLOCK = 16384  # samples per block of sample_clamped (benchmarks/README.md, "Throughput")
+
+
+def _sample_block(flat: np.ndarray, w: int, h: int, x: np.ndarray, y: np.ndarray, wrap_x: bool) -> np.ndarray:
     x0, y0 = np.floor(x), np.floor(y)
     wx, wy = _weights4(x - x0), _weights4(y - y0)
     taps = np.arange(-1, 3)
     cols = x0.astype(np.int64)[:, None] + taps
     cols = np.mod(cols, w) if wrap_x else np.clip(cols, 0, w - 1)
     rows = np.clip(y0.astype(np.int64)[:, None] + taps, 0, h - 1) * w
-    out = np.zeros((x.size, c), dtype=np.float32)
+    out = np.zeros((x.size, flat.shape[1]), dtype=np.float32)
     acc = np.empty_like(out)
     lo = hi = None
     for j in range(4):
