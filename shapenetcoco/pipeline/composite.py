@@ -15,7 +15,7 @@ from PIL import Image
 
 from ..dataset import contract, exr
 from ..geometry import cameras
-from ..geometry.colour import linear_to_srgb
+from ..geometry.colour import linear_to_srgb8
 from .job import PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_PEEL, RAW_RGB, layer_pass, raw_name
 
 WHITE = contract.WHITE
@@ -37,8 +37,9 @@ def nocs_png(nocs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def read_view(raw_dir: Path, index: int, layers: int) -> dict:
-    """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count."""
+def read_view(raw_dir: Path, index: int, layers: int, *, all_layers: bool = True) -> dict:
+    """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count;
+    with ``all_layers`` also ``nocs_k<k>``/``depth_k<k>`` of each of the ``layers`` peel layers."""
     peel = exr.read_channels(raw_dir / raw_name(RAW_PEEL, index))
     rgb = exr.read_channels(raw_dir / raw_name(RAW_RGB, index))
     first_nocs, first_depth = layer_pass("nocs", 0), layer_pass("depth", 0)
@@ -50,21 +51,36 @@ def read_view(raw_dir: Path, index: int, layers: int) -> dict:
                            "truncated file, full disk?")
     hits = np.rint(peel[f"{PASS_HITS}.X"]).astype(np.int32)
     mask = hits >= 1
+
+    def gated(name: str, keep: np.ndarray) -> np.ndarray:
+        """A raw channel, zero where ``keep`` is False: ``np.where(keep, channel, 0.0)``, done in
+        place (the arrays read here are this function's own)."""
+        a = peel[name]
+        if not a.flags.writeable:
+            a = a.copy()
+        a[~keep] = 0.0
+        return a
+
+    def gated3(layer: str, keep: np.ndarray) -> np.ndarray:
+        return np.stack([gated(f"{layer}.{c}", keep) for c in "RGB"], axis=-1)
+
     maps = {
         "hits": hits,
         "mask": mask,
-        "nocs_00": np.where(mask[..., None], contract.stack(peel, first_nocs), 0.0).astype(np.float32),
-        "depth_00": np.where(mask, peel[f"{first_depth}.X"], 0.0).astype(np.float32),
-        "nocs_01": np.where(mask[..., None], contract.stack(peel, PASS_NOCS_LAST), 0.0).astype(np.float32),
-        "depth_01": np.where(mask, peel[f"{PASS_DEPTH_LAST}.X"], 0.0).astype(np.float32),
-        "peel_01": np.where(mask[..., None], contract.stack(peel, PASS_ALBEDO_LAST), 0.0).astype(np.float32),
+        "nocs_00": gated3(first_nocs, mask),
+        "depth_00": gated(f"{first_depth}.X", mask),
+        "nocs_01": gated3(PASS_NOCS_LAST, mask),
+        "depth_01": gated(f"{PASS_DEPTH_LAST}.X", mask),
+        "peel_01": gated3(PASS_ALBEDO_LAST, mask),
         "rgb": np.stack([rgb[c] for c in "RGB"], axis=-1),
         "alpha": rgb["A"],
     }
-    for k in range(layers):
-        maps[f"nocs_k{k}"] = np.where((hits > k)[..., None], contract.stack(peel, layer_pass("nocs", k)),
-                                      0.0).astype(np.float32)
-        maps[f"depth_k{k}"] = np.where(hits > k, peel[f"{layer_pass('depth', k)}.X"], 0.0).astype(np.float32)
+    for k in range(layers if all_layers else 0):
+        if k == 0:  # the first layer is the first hit: gated on hits > 0, the mask, as above
+            maps["nocs_k0"], maps["depth_k0"] = maps["nocs_00"], maps["depth_00"]
+            continue
+        maps[f"nocs_k{k}"] = gated3(layer_pass("nocs", k), hits > k)
+        maps[f"depth_k{k}"] = gated(f"{layer_pass('depth', k)}.X", hits > k)
     return maps
 
 
@@ -81,7 +97,7 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background) -> np.ndarray:
         rows, cols = np.nonzero(a < 1.0)
         linear = rgb.copy()
         linear[rows, cols] = rgb[rows, cols] + background.at(rows, cols) * (1.0 - a[rows, cols])[:, None]
-    return to_uint8(linear_to_srgb(np.clip(linear, 0.0, 1.0)))
+    return linear_to_srgb8(linear)
 
 
 def camera_pose(view: dict, nocs: dict) -> dict:
@@ -117,14 +133,14 @@ def write_view(raw_dir: Path, out_dir: Path, job: dict, view: dict, meta: dict,
     index = view["index"]
     layers = int(job["render"]["layers"])
     width, height = job["render"]["width"], job["render"]["height"]
-    maps = read_view(raw_dir, index, layers)
+    maps = read_view(raw_dir, index, layers, all_layers=all_layers)
     mask = maps["mask"]
     if not mask.any():
         raise EmptyView(f"view {index}: the object is not in the image (empty mask); check the camera "
                         "distance and intrinsics, or the mesh's scale")
     paths = {f: contract.frame_path(out_dir, index, f) for f in contract.VIEW_FILES}
     save_png(paths[contract.COLOR_00], composite(maps["rgb"], maps["alpha"], background))
-    peel = to_uint8(linear_to_srgb(np.clip(maps["peel_01"], 0.0, 1.0)))
+    peel = linear_to_srgb8(maps["peel_01"])
     peel[~mask] = WHITE
     save_png(paths[contract.COLOR_01], peel)
     save_png(paths[contract.NOCS_00], nocs_png(maps["nocs_00"], mask))
