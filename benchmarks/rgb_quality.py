@@ -38,7 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
-from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, raw_name
+from shapenetcoco.pipeline.job import RAW_PEEL, raw_name
 from shapenetcoco.pipeline import composite  # noqa: E402
 from shapenetcoco.dataset.exr import read_channels  # noqa: E402
 from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
@@ -75,6 +75,8 @@ SETTINGS = {
     "crop, 12 spp, blue noise": dict(CROP, samples=12, sampling_pattern="blue_noise"),
     "crop, 14 spp, blue noise": dict(CROP, samples=14, sampling_pattern="blue_noise"),
     "crop, blue noise, no light tree": dict(CROP, sampling_pattern="blue_noise", light_tree=False),
+    "crop, 14 spp, blue noise, no light tree": dict(CROP, samples=14, sampling_pattern="blue_noise", light_tree=False),
+    "crop, 13 spp, blue noise, no light tree": dict(CROP, samples=13, sampling_pattern="blue_noise", light_tree=False),
     "crop, blue noise, OIDN fast quality": dict(CROP, sampling_pattern="blue_noise", denoise_quality="fast"),
     "crop, blue noise, 1 bounce": dict(CROP, sampling_pattern="blue_noise", max_bounces=1),
     "crop, blue noise, importance map 768": dict(CROP, sampling_pattern="blue_noise", environment_map=768),
@@ -135,7 +137,7 @@ def images(job, meta, backgrounds, folder: Path):
     out = []
     for view in job["views"]:
         i = view["index"]
-        rgb = read_channels(folder / raw_name(RAW_RGB, i))
+        rgb = composite.read_raw_rgb(folder, i, (job["render"]["height"], job["render"]["width"]))
         image = composite.composite(np.stack([rgb[c] for c in "RGB"], -1), rgb["A"], backgrounds[i])
         peel = folder / raw_name(RAW_PEEL, i)
         mask = np.rint(read_channels(peel)["hits.X"]) >= 1 if peel.exists() else None

@@ -71,6 +71,8 @@ def main() -> None:
     ap.add_argument("--cores-per-node", type=int, default=32)
     ap.add_argument("--before-rev", help="also run 1 x 1 and W x 1 with this git revision (e.g. the last "
                     "commit before a speed change)")
+    ap.add_argument("--only", help="run only these configurations (comma-separated labels, e.g. "
+                    "'2 x 1,before 2 x 1': the default layout now and before)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     cores = len(os.sched_getaffinity(0))
@@ -79,6 +81,12 @@ def main() -> None:
         configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False)]
     if args.before_rev:
         configs += [("before 1 x 1", 1, 1, True), (f"before {args.max_workers} x 1", args.max_workers, 1, True)]
+    if args.only:
+        wanted = [s.strip() for s in args.only.split(",")]
+        unknown = set(wanted) - {c[0] for c in configs}
+        if unknown:
+            ap.error(f"--only: no configuration {sorted(unknown)}; there are {[c[0] for c in configs]}")
+        configs = [c for c in configs if c[0] in wanted]
     runs: dict[str, list[dict]] = {c[0]: [] for c in configs}
     with tempfile.TemporaryDirectory() as tmp:
         before = common.checkout(args.before_rev, Path(tmp)) if args.before_rev else None
@@ -99,28 +107,29 @@ def main() -> None:
     for label, *_ in configs:
         print(f"{label:18s} {med(label):8.3f} {med(label, 'worker_cpu_s_per_view'):18.3f} "
               f"{med(label, 'driver_cpu_s_per_view'):18.3f} {max(r['peak_rss_mb'] for r in runs[label]):12.0f}")
-    one = med("1 x 1")
     for w in sorted({2, args.max_workers} - {1}):
-        print(f"scaling 1 -> {w} one-thread workers: {med(f'{w} x 1') / one:.2f}x; "
-              f"pinned / unpinned: {med(f'{w} x 1') / med(f'{w} x 1 no-pin'):.2f}x; "
-              f"against 1 x cores: {med(f'{w} x 1') / med('1 x cores'):.2f}x")
+        if {"1 x 1", f"{w} x 1", f"{w} x 1 no-pin", "1 x cores"} <= set(runs):
+            print(f"scaling 1 -> {w} one-thread workers: {med(f'{w} x 1') / med('1 x 1'):.2f}x; "
+                  f"pinned / unpinned: {med(f'{w} x 1') / med(f'{w} x 1 no-pin'):.2f}x; "
+                  f"against 1 x cores: {med(f'{w} x 1') / med('1 x cores'):.2f}x")
     if args.before_rev:
         for w in (1, args.max_workers):
-            print(f"now against {args.before_rev}, {w} x 1: {med(f'{w} x 1') / med(f'before {w} x 1'):.2f}x "
-                  f"views/s, {med(f'before {w} x 1', 'worker_cpu_s_per_view') / med(f'{w} x 1', 'worker_cpu_s_per_view'):.2f}x "
-                  "less worker CPU per view")
-    print("\nseconds per view by phase (median over instances and runs), 1 x 1:")
+            if {f"{w} x 1", f"before {w} x 1"} <= set(runs):
+                print(f"now against {args.before_rev}, {w} x 1: {med(f'{w} x 1') / med(f'before {w} x 1'):.2f}x "
+                      f"views/s, {med(f'before {w} x 1', 'worker_cpu_s_per_view') / med(f'{w} x 1', 'worker_cpu_s_per_view'):.2f}x "
+                      "less worker CPU per view, driver CPU per view "
+                      f"{med(f'before {w} x 1', 'driver_cpu_s_per_view'):.3f} -> {med(f'{w} x 1', 'driver_cpu_s_per_view'):.3f} s")
+    first = configs[0][0]
+    print(f"\nseconds per view by phase (median over instances and runs), {first}:")
     for k in PHASES:
-        print(f"  {k:10s} {statistics.median(r['phases_s_per_view'][k] for r in runs['1 x 1']):.3f}")
-    # per-core rate: one pinned one-thread worker is one core's worth
-    per_core = one
-    total = args.nodes * args.cores_per_node
-    hours = FULL_VIEWS / (per_core * total) / 3600
-    print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core on {args.nodes} nodes x "
-          f"{args.cores_per_node} cores = {hours:.1f} h ({hours / 24:.2f} days) at {args.width}x{args.height}")
-    driver = med(f"{args.max_workers} x 1", "driver_cpu_s_per_view")
-    print(f"the driver spends {driver:.3f} CPU s per view, in each worker's own thread and almost all "
-          "outside the GIL (benchmarks/driver_writes.py)")
+        print(f"  {k:10s} {statistics.median(r['phases_s_per_view'][k] for r in runs[first]):.3f}")
+    hours = None
+    if "1 x 1" in runs:  # per-core rate: one pinned one-thread worker is one core's worth
+        per_core = med("1 x 1")
+        total = args.nodes * args.cores_per_node
+        hours = FULL_VIEWS / (per_core * total) / 3600
+        print(f"\nprojection: {FULL_VIEWS:,} views at {per_core:.3f} views/s per core on {args.nodes} nodes x "
+              f"{args.cores_per_node} cores = {hours:.1f} h ({hours / 24:.2f} days) at {args.width}x{args.height}")
     if args.json:
         args.json.write_text(json.dumps({"runs": runs, "projection_hours": hours}, indent=1))
 

@@ -83,7 +83,8 @@ import numpy as np  # noqa: E402
 
 from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
 from shapenetcoco.pipeline.job import (  # noqa: E402,F401
-    PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_PEEL, RAW_RGB, check_job, layer_pass, peel_passes,
+    PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, PASS_NOCS_LAST, RAW_BOX_SUFFIX, RAW_PEEL, RAW_RGB, check_job, layer_pass,
+    peel_passes,
     raw_name, with_defaults,
 )
 from peel import build_peel_material, build_portal_material, make_catcher  # noqa: E402
@@ -164,6 +165,17 @@ def render_box(scene, path: str, multilayer: bool, box: tuple, width: int, heigh
     write_channels(path, channels, compression="none")
     os.remove(scratch)
     return seconds, time.perf_counter() - start
+
+
+def render_crop(scene, path: str, box: tuple, width: int, height: int) -> float:
+    """Render only the pixels of ``box`` into ``path`` as Cycles writes them (box-sized RGBA),
+    with the box beside it (``<path>.box``: ``composite.read_raw_rgb`` places it in the image).
+    Returns the render's seconds."""
+    set_border(scene, box, width, height)
+    seconds = render_to(scene, path, False)
+    with open(path + RAW_BOX_SUFFIX, "w") as f:
+        json.dump([int(v) for v in box], f)
+    return seconds
 
 
 def fill_misses(channels: dict, layers: int) -> int:
@@ -253,7 +265,7 @@ def run_job(job: dict) -> dict:
             path = os.path.join(raw, raw_name(RAW_RGB, view["index"]))
             if crop:
                 box = object_box(vertices, view, width, height, margin)
-                seconds = sum(render_box(scene, path, False, box, width, height, rgb_channel))
+                seconds = render_crop(scene, path, box, width, height)
             else:
                 seconds = render_to(scene, path, False)
             rgb_seconds[view["index"]] = seconds

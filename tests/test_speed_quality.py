@@ -23,7 +23,8 @@ from shapenetcoco.meshes import prepare
 from shapenetcoco import options
 from shapenetcoco.pipeline import plan
 from shapenetcoco.dataset.exr import read_channels
-from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, JobError, check_job, raw_name
+from shapenetcoco.pipeline import composite
+from shapenetcoco.pipeline.job import RAW_BOX_SUFFIX, RAW_PEEL, RAW_RGB, JobError, check_job, raw_name
 from shapenetcoco.errors import ArgError
 from shapenetcoco.pipeline.blender import WorkerProcess
 from shapenetcoco.pipeline.settings import QUALITY
@@ -79,8 +80,9 @@ def test_cropped_renders_equal_the_whole_image(tmp_path, worker):
     assert timings["per_view"]["peel"] and all(t > 0 for t in timings["per_view"]["peel_last"])
     for view in job["views"]:
         i = view["index"]
-        a, b = read_channels(whole / raw_name(RAW_RGB, i)), read_channels(box / raw_name(RAW_RGB, i))
+        a, b = read_channels(whole / raw_name(RAW_RGB, i)), composite.read_raw_rgb(box, i, (H, W))
         assert a["A"].shape == b["A"].shape == (H, W)
+        assert (box / (raw_name(RAW_RGB, i) + RAW_BOX_SUFFIX)).exists()  # the box alone was written
         for c in "RGBA":  # Cycles' samples do not depend on the border: the same pixels
             assert np.array_equal(a[c], b[c]), (i, c)
         a, b = read_channels(whole / raw_name(RAW_PEEL, i)), read_channels(box / raw_name(RAW_PEEL, i))

@@ -190,6 +190,7 @@ def with_defaults(job: dict) -> dict:
 
 RAW_RGB = "rgb"
 RAW_PEEL = "peel"
+RAW_BOX_SUFFIX = ".box"  # beside a raw render of the object's box only: "[x0, y0, x1, y1]"
 PASS_HITS = "hits"                # number of surfaces along the pixel's ray
 PASS_NOCS_LAST = "nocs_last"      # NOCS, view depth and albedo of the last hit
 PASS_DEPTH_LAST = "depth_last"
