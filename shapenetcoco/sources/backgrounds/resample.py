@@ -74,7 +74,7 @@ def sample_clamped(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool =
     floor(y) + 1`` (wrapped / clamped).
     """
     h, w, c = img.shape
-    flat = np.ascontiguousarray(img, dtype=np.float32).reshape(h * w, c)
+    planes = _planes(img)
     x = np.asarray(x, dtype=np.float64).ravel()
     y = np.asarray(y, dtype=np.float64).ravel()
     out = np.empty((x.size, c), dtype=np.float32)
@@ -82,33 +82,52 @@ def sample_clamped(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap_x: bool =
     # result does not depend on the block size)
     for start in range(0, x.size, _BLOCK):
         stop = start + _BLOCK
-        out[start:stop] = _sample_block(flat, w, h, x[start:stop], y[start:stop], wrap_x)
+        out[start:stop] = _sample_block(planes, w, h, x[start:stop], y[start:stop], wrap_x).T
     return out
 
 
 _BLOCK = 16384  # samples per block of sample_clamped (benchmarks/README.md, "Throughput")
+_PLANES: list = []  # (image, its planes) of the last images sampled: a panorama serves many views
 
 
-def _sample_block(flat: np.ndarray, w: int, h: int, x: np.ndarray, y: np.ndarray, wrap_x: bool) -> np.ndarray:
+def _planes(img: np.ndarray) -> np.ndarray:
+    """``(C, H * W)`` float32 channel planes of ``(H, W, C)`` ``img`` (kept for the last few
+    images: the arithmetic on whole planes runs several times faster than on rows of C values,
+    and gives the same values)."""
+    for image, planes in _PLANES:
+        if image is img:
+            return planes
+    h, w, c = img.shape
+    planes = np.ascontiguousarray(np.asarray(img, dtype=np.float32).reshape(h * w, c).T)
+    if not img.flags.writeable:  # a cached, read-only panorama: worth keeping
+        _PLANES.insert(0, (img, planes))
+        del _PLANES[8:]
+    return planes
+
+
+def _sample_block(planes: np.ndarray, w: int, h: int, x: np.ndarray, y: np.ndarray, wrap_x: bool) -> np.ndarray:
+    """:func:`sample_clamped` of one block of points from ``(C, H * W)`` planes: ``(C, n)``."""
     x0, y0 = np.floor(x), np.floor(y)
-    wx, wy = _weights4(x - x0), _weights4(y - y0)
-    taps = np.arange(-1, 3)
-    cols = x0.astype(np.int64)[:, None] + taps
-    cols = np.mod(cols, w) if wrap_x else np.clip(cols, 0, w - 1)
-    rows = np.clip(y0.astype(np.int64)[:, None] + taps, 0, h - 1) * w
-    out = np.zeros((x.size, flat.shape[1]), dtype=np.float32)
+    wx, wy = _weights4(x - x0).T.copy(), _weights4(y - y0).T.copy()
+    xi, yi = x0.astype(np.int64), y0.astype(np.int64)
+    if wrap_x:  # x0 lies in [-1, w - 1] for x in [-1/2, w - 1/2): taps in [-2, w + 1], wrapped without a division
+        cols = [np.mod(xi + t, w) if xi.size and (xi.min() + t < -w or xi.max() + t >= 2 * w) else
+                np.where(xi + t < 0, xi + t + w, np.where(xi + t >= w, xi + t - w, xi + t)) for t in range(-1, 3)]
+    else:
+        cols = [np.clip(xi + t, 0, w - 1) for t in range(-1, 3)]
+    rows = [np.clip(yi + t, 0, h - 1) * w for t in range(-1, 3)]
+    out = np.zeros((planes.shape[0], x.size), dtype=np.float32)
     acc = np.empty_like(out)
     lo = hi = None
     for j in range(4):
         acc[:] = 0.0
         for i in range(4):
-            v = np.take(flat, rows[:, j] + cols[:, i], axis=0)
-            v_w = v * wx[:, i, None]
-            acc += v_w
+            v = np.take(planes, rows[j] + cols[i], axis=1)
+            acc += v * wx[i]
             if 1 <= i <= 2 and 1 <= j <= 2:
                 lo = v.copy() if lo is None else np.minimum(lo, v, out=lo)
                 hi = v.copy() if hi is None else np.maximum(hi, v, out=hi)
-        out += wy[:, j, None] * acc
+        out += wy[j] * acc
     return np.clip(out, lo, hi, out=out)
 
 
