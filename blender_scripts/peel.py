@@ -18,6 +18,11 @@ Two ways to find the last hit along a pixel's ray:
   hit count of a first render is read back through an image texture in Window
   coordinates and the ``*_last`` AOVs gate on Transparent Depth == count - 1.
 
+``build_shaded_material`` (``peel_colour: "shaded"``): after the peel, the original material
+where a shading point lies at or behind the pixel's last hit, transparent where it lies in
+front of it (its camera depth below a per-pixel threshold read back through an image texture
+in Window coordinates): the shaded render of the last-hit surface alone.
+
 Nothing here changes between the views of a job (only the camera moves), so Cycles
 keeps its BVH from the first peel render to the last.
 """
@@ -216,3 +221,36 @@ def make_catcher(scene, centre, radius: float):
     obj.location = tuple(float(c) for c in centre)
     scene.collection.objects.link(obj)
     return obj
+
+
+def build_shaded_material(material, front_image):
+    """``material`` as it shades, made transparent (to camera, shadow and bounce rays alike)
+    wherever the shading point's camera depth (View Z Depth) lies below the threshold that
+    ``front_image`` holds (R channel, Window coordinates, Closest: any resolution, the frame's
+    aspect; 0 outside the image and off the mask, so there nothing is removed): the surfaces
+    in front of the last hit."""
+    shaded = material.copy() if material is not None else bpy.data.materials.new("shaded")
+    shaded.name = f"__shaded_{material.name if material else 'none'}"
+    shaded.use_nodes = True
+    tree = shaded.node_tree
+    output = next((n for n in tree.nodes if n.type == "OUTPUT_MATERIAL" and n.is_active_output), None)
+    if output is None:
+        output = tree.nodes.new("ShaderNodeOutputMaterial")
+    g = Graph(tree)
+    links = output.inputs["Surface"].links
+    if links:
+        surface = links[0].from_socket
+    else:  # a material without a surface: the grey of a material-less mesh
+        bsdf = g.new("ShaderNodeBsdfPrincipled")
+        bsdf.inputs["Base Color"].default_value = (0.7, 0.7, 0.7, 1.0)
+        surface = bsdf.outputs[0]
+    texcoord = g.new("ShaderNodeTexCoord")
+    front = g.new("ShaderNodeTexImage", image=front_image, interpolation="Closest", extension="CLIP")
+    g.links.new(texcoord.outputs["Window"], front.inputs["Vector"])
+    channels = g.new("ShaderNodeSeparateColor")
+    g.links.new(front.outputs["Color"], channels.inputs["Color"])
+    view_z = g.new("ShaderNodeCameraData").outputs["View Z Depth"]
+    in_front = g.math("MULTIPLY", g.math("LESS_THAN", view_z, channels.outputs["Red"]),
+                      g.math("GREATER_THAN", view_z, 0.0))
+    g.links.new(g.mix(in_front, surface, _transparent(g)), output.inputs["Surface"])
+    return shaded

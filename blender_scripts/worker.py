@@ -47,6 +47,14 @@ Depth" == k, and a constant-1 AOV sums to the hit count. The last hit (``peel_mo
 - ``two_pass``: the first render's hit count is read back through an image texture in
   window coordinates by a second render, gated on Transparent Depth == count - 1.
 
+The shaded peeled colour (``peel_colour: "shaded"``, ``shade.py``): after the peel, one
+more render per view with the RGB's lights, world, samples and denoiser, in which every
+material is transparent (to every ray, so to shadow rays too) where the shading point lies
+in front of the pixel's last hit (``peel.build_shaded_material``: its camera depth below a
+threshold map made from the peel's ``depth_last``, read back in Window coordinates) and
+shades as before elsewhere; its colour, un-premultiplied, replaces ``albedo_last`` in the
+peel EXR (the mask's pixels; zero elsewhere).
+
 Only the camera and the border change between the peel renders of a job, so Cycles
 builds the peel BVH once. The shaded renders change the lighting per view; a panorama
 is chosen by values in the world shader (``scene_setup.setup_world``), not by assigning
@@ -248,12 +256,16 @@ def run_job(job: dict) -> dict:
     os.makedirs(raw, exist_ok=True)
     timings["setup"] = time.perf_counter() - t0
     views = job["views"]
+    lights: list = []
+    shaded = settings["peel"] and settings["peel_colour"] == "shaded"
+    if shaded:
+        timings["shade"] = 0.0
+        per_view["shade"], per_view_cpu["shade"] = [], []
 
     if settings["rgb"]:
         set_rgb_engine(scene, settings)
         set_shading_quality(scene, settings)
         margin = int(settings["crop_margin"])
-        lights: list = []
         rgb_seconds: dict[int, float] = {}
         rgb_cpu: dict[int, float] = {}
         # views that share a panorama in a row: Cycles keeps the panorama it last used loaded
@@ -277,8 +289,14 @@ def run_job(job: dict) -> dict:
             obj.hide_render = True
         set_environment(world, None)  # the peel renders see no light
         scene.render.engine = "CYCLES"
+    originals = [[slot.material for slot in obj.material_slots] for obj in objects]
     if settings["peel"]:
         peel_views(job, scene, world, objects, vertices, cam, timings, per_view, per_view_cpu)
+    if shaded:
+        from shade import shade_views
+
+        shade_views(job, scene, world, objects, originals, vertices, cam, lights, timings, per_view, per_view_cpu,
+                    render_box=render_box, render_to=render_to, keep=rgb_channel, margin=PEEL_MARGIN)
     timings["total"] = time.perf_counter() - t0
     timings["per_view"] = per_view  # the first view's renders also build the BVH; later ones reuse it
     timings["per_view_cpu"] = per_view_cpu

@@ -22,7 +22,7 @@ from .errors import ArgError, UserError
 from .pipeline import defaults
 from .pipeline.defaults import GENERATE
 from .pipeline.executors import EXECUTORS
-from .pipeline.job import DENOISERS, DEVICES, ENGINES
+from .pipeline.job import DENOISERS, DEVICES, ENGINES, PEEL_COLOURS
 from .pipeline.settings import LIGHTING, QUALITY, QUALITY_HELP
 from .sources.items import FRONT_AXES, UP_AXES
 
@@ -160,6 +160,11 @@ def main() -> None:
 @click.option("--gpus", help="GPU indices, e.g. 0,1: worker k renders on GPU gpus[k % n].")
 @click.option("--engine", type=click.Choice(ENGINES), default=GENERATE["engine"], show_default=True,
               help="Renderer of the RGB images (the maps always come from Cycles' peeling).")
+@click.option("--peel-colour", type=click.Choice(PEEL_COLOURS), default=GENERATE["peel_colour"], show_default=True,
+              help="Color_01 / peel_01, the last hit's colour: its albedo, or shaded as the original "
+                   "dataset's: Cycles' colour of the last-hit surface under the view's lights and world "
+                   "with the surfaces in front of it transparent (one more RGB render per view; cost: "
+                   "benchmarks/README.md).")
 @click.option("--executor", type=click.Choice(EXECUTORS), default=GENERATE["executor"], show_default=True,
               help="Local process pool, or a Ray cluster (OUT on a filesystem every node sees).")
 @click.option("--ray-address", help="Ray cluster to join: auto or HOST:PORT (default: start a local one).")
@@ -172,7 +177,7 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
              limit, variant, views, width, height,
              focal, cx, cy, samples, denoise, quality, distance, elevation, azimuth, layers, backgrounds, lighting,
              coco_annotations, split_text, split_file, workers_text, seed, timeout, half, memory_limit,
-             device, gpus, engine, executor, ray_address, shard, threads, no_pin, no_progress):
+             device, gpus, engine, peel_colour, executor, ray_address, shard, threads, no_pin, no_progress):
     """Render a dataset into OUT (resumes when OUT holds an unfinished run of the same settings)."""
     from .pipeline.executors import make_executor
     from .pipeline.driver import Generator
@@ -184,7 +189,8 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
         settings = options.render_settings(variant, views=views, width=width, height=height, focal=focal, cx=cx,
                                            cy=cy, samples=samples, denoise=denoise, distance=distance,
                                            elevation=elevation, azimuth=azimuth, layers=layers, seed=seed,
-                                           half=half, engine=engine, lighting=lighting, quality=quality)
+                                           half=half, engine=engine, lighting=lighting, quality=quality,
+                                           peel_colour=peel_colour)
         background_kind = backgrounds if backgrounds is not None else settings.background["kind"]
         options.check_lighting(lighting, background_kind)
         run = options.run_options(out, timeout=timeout, memory_limit=memory_limit, threads=threads, no_pin=no_pin,
@@ -230,7 +236,7 @@ def generate(out, shapenet_dir, mesh_dir, bop_dir, per_object, category, categor
         click.echo(f"stopped: {summary.stopped}", err=True)
     if summary.views:
         phases = ", ".join(f"{k} {v / summary.views:.3f}" for k, v in sorted(summary.phases.items())
-                           if k in ("rgb", "peel", "peel_last", "write", "prepare", "setup"))
+                           if k in ("rgb", "peel", "peel_last", "shade", "write", "prepare", "setup"))
         click.echo(f"seconds per view: {phases}", err=True)
     for record in summary.failures[:10]:
         click.echo(f"failed: {contract.record_key(record)}: {record['reason']}", err=True)

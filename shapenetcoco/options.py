@@ -204,7 +204,8 @@ def check_lighting(lighting: str, background: str) -> None:
 def render_settings(variant: str, *, views=None, width=None, height=None, focal=None, cx=None, cy=None,
                     samples=None, denoise=None, distance=None, elevation=None, azimuth=None, layers=None,
                     seed: int = GENERATE["seed"], half: bool = False, engine: str = GENERATE["engine"],
-                    lighting: str = GENERATE["lighting"], quality: str = GENERATE["quality"]) -> RenderSettings:
+                    lighting: str = GENERATE["lighting"], quality: str = GENERATE["quality"],
+                    peel_colour: str = GENERATE["peel_colour"]) -> RenderSettings:
     """The variant's preset with every option given on the command line applied and checked.
     ``quality`` puts a ``QUALITY`` level over the preset; ``samples`` and ``denoise`` go over both.
 
@@ -268,7 +269,8 @@ def render_settings(variant: str, *, views=None, width=None, height=None, focal=
     if not (-360 <= config["azimuth"][0] and config["azimuth"][1] <= 360):
         raise ArgError("--azimuth", f"must lie within [-360, 360] degrees, got {shown['azimuth']}")
     try:
-        return RenderSettings.from_preset(config, seed=seed, half=bool(half), engine=engine, lighting=lighting)
+        return RenderSettings.from_preset(config, seed=seed, half=bool(half), engine=engine, lighting=lighting,
+                                          peel_colour=peel_colour)
     except (TypeError, ValueError) as exc:
         raise ArgError("--variant", f"preset {variant!r} is malformed ({exc})") from None
 

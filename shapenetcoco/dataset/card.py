@@ -190,6 +190,8 @@ def command(meta: dict, records: list[dict]) -> str:
     if cfg.get("half"):
         parts.append("--half")
     parts += [f"--engine {cfg.get('engine', 'cycles')}", f"--lighting {cfg.get('lighting', 'auto')}"]
+    if cfg.get("peel_colour", "albedo") != "albedo":  # recorded only where it is not the default
+        parts.append(f"--peel-colour {cfg['peel_colour']}")
     background = cfg.get("background") or {}
     bkind, root = background.get("kind", "per-category"), str(background.get("root") or "")
     if bkind in ("white", "panoramas") and (bkind == "white" or root.startswith("bpy:")):
@@ -410,6 +412,10 @@ def render(meta: dict, records: list[dict], *, layout: str = "out", coverage_val
              "The maps and records of each sample come from these files of each view of the dataset (the "
              "names are the same):")
     lines += [*(extra or []), where, "", *_maps_lines(), ""]
+    if (meta.get("config") or {}).get("peel_colour", "albedo") == "shaded":
+        lines += ["In this dataset `Color_01` and `peel_01` hold the last hit's shaded colour (`--peel-colour "
+                  "shaded`): Cycles' render of the last-hit surface under the view's lights and world, the "
+                  "surfaces in front of it transparent, in place of the albedo.", ""]
     lines += ["## Camera", "", *camera_lines(meta), ""]
     versions = meta.get("versions") or {}
     completion = meta.get("completion") or {}

@@ -32,6 +32,7 @@ GENERATE = {
     "timeout": 900.0,                        # --timeout, seconds per phase of an instance
     "device": JOB_DEFAULTS["render.device"],  # --device
     "engine": JOB_DEFAULTS["render.engine"],  # --engine of the RGB images
+    "peel_colour": JOB_DEFAULTS["render.peel_colour"],  # --peel-colour: what Color_01 holds
     "executor": "local",                     # --executor
 }
 

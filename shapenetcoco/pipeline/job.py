@@ -71,6 +71,13 @@ job with it before the worker reads it).
     the hit count back through an image); ``per_layer`` the naive
     one-render-per-layer baseline of ``benchmarks/view_phases.py``
     (``blender_scripts/baseline_peel.py``), same maps, much slower.
+    ``peel_colour`` (``"albedo"`` | ``"shaded"``, optional, default "albedo"): what the
+    ``albedo_last`` channels of ``peel_<view>.exr`` hold: the albedo at the last hit (the
+    material's Base Color), or its shaded colour: a Cycles render of the view with its own
+    lights and world, the samples and denoiser of the RGB, in which every surface whose
+    camera depth lies in front of the pixel's last hit is transparent to every ray (shadow
+    rays included), written un-premultiplied (``blender_scripts/shade.py``).
+    Needs ``peel`` and the ``portal`` peel.
     ``clip_start`` (number > 0, mesh units): camera near clip.
     ``clip_end`` (number > clip_start, mesh units): camera far clip.
 ``world`` (object, optional, default {}): the constant world background.
@@ -123,6 +130,7 @@ DEVICES = ("cpu", "cuda", "optix", "auto")
 ENGINES = ("cycles", "eevee")
 DENOISERS = ("fast", "accurate", "none")
 PEEL_MODES = ("portal", "two_pass", "per_layer")
+PEEL_COLOURS = ("albedo", "shaded")  # generate --peel-colour: what Color_01 / peel_01 hold
 DENOISE_QUALITIES = ("high", "balanced", "fast")
 DENOISE_PASSES = ("albedo_normal", "albedo", "none")
 SAMPLING_PATTERNS = ("tabulated_sobol", "blue_noise", "automatic")
@@ -152,6 +160,7 @@ DEFAULTS = {
     "render.rgb": True,
     "render.peel": True,
     "render.peel_mode": "portal",
+    "render.peel_colour": "albedo",
     "world": {},
     "world.color": [1.0, 1.0, 1.0],
     "world.strength": 0.5,
@@ -194,7 +203,7 @@ RAW_BOX_SUFFIX = ".box"  # beside a raw render of the object's box only: "[x0, y
 PASS_HITS = "hits"                # number of surfaces along the pixel's ray
 PASS_NOCS_LAST = "nocs_last"      # NOCS, view depth and albedo of the last hit
 PASS_DEPTH_LAST = "depth_last"
-PASS_ALBEDO_LAST = "albedo_last"
+PASS_ALBEDO_LAST = "albedo_last"  # with render.peel_colour "shaded": the shaded colour of the last hit
 
 
 def raw_name(kind: str, index: int) -> str:
@@ -302,10 +311,13 @@ def check_job(job) -> None:
     for key in ("rgb", "peel", "crop", "light_tree"):
         if not isinstance(_optional(render, key), bool):
             raise JobError(f"render.{key}: expected true or false, got {render.get(key)!r}")
-    for key, choices in (("peel_mode", PEEL_MODES), ("denoise_quality", DENOISE_QUALITIES),
-                         ("denoise_passes", DENOISE_PASSES), ("sampling_pattern", SAMPLING_PATTERNS)):
+    for key, choices in (("peel_mode", PEEL_MODES), ("peel_colour", PEEL_COLOURS),
+                         ("denoise_quality", DENOISE_QUALITIES), ("denoise_passes", DENOISE_PASSES),
+                         ("sampling_pattern", SAMPLING_PATTERNS)):
         if _optional(render, key) not in choices:
             raise JobError(f"render.{key}: {render.get(key)!r} is not {', '.join(choices[:-1])} or {choices[-1]}")
+    if _optional(render, "peel_colour") == "shaded" and _optional(render, "peel_mode") != "portal":
+        raise JobError(f"render.peel_colour: shaded needs peel_mode portal, not {render.get('peel_mode')!r}")
     _number("render.crop_margin", _optional(render, "crop_margin"), 0, 4096, integer=True)
     _number("render.environment_map", _optional(render, "environment_map"), 16, 8192, integer=True)
     _number("render.adaptive_threshold", _optional(render, "adaptive_threshold"), 0, 1)

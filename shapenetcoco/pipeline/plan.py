@@ -79,7 +79,7 @@ def render_section(settings: RenderSettings, key: str, distances: list[float], d
     """The job's ``render`` object of instance ``key`` whose views lie at ``distances``."""
     intr = settings.intrinsics
     render_seed = int.from_bytes(hashlib.sha256(f"{int(settings.seed)}/{key}/render".encode()).digest()[:4], "big")
-    return {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
+    render = {"width": intr.width, "height": intr.height, "samples": int(settings.samples),
             "denoise": settings.denoise, "max_bounces": int(settings.max_bounces),
             "denoise_quality": settings.denoise_quality, "denoise_passes": settings.denoise_passes,
             "adaptive_threshold": float(settings.adaptive_threshold), "crop": bool(settings.crop),
@@ -90,6 +90,9 @@ def render_section(settings: RenderSettings, key: str, distances: list[float], d
             # every surface point lies within half a diagonal of the box centre
             "clip_start": max(min(distances) - 0.6 * diagonal, 1e-4 * diagonal),
             "clip_end": max(distances) + 0.6 * diagonal}
+    if settings.peel_colour != DEFAULTS["render.peel_colour"]:  # the default's jobs as before the option
+        render["peel_colour"] = settings.peel_colour
+    return render
 
 
 def build_job(item: MeshItem, mesh: PreparedMesh, settings: RenderSettings, raw_dir: str,

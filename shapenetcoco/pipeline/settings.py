@@ -73,6 +73,7 @@ class RenderSettings:
     seed: int = GENERATE["seed"]  # seed of every random choice
     half: bool = False           # half floats in Layers.exr
     engine: str = DEFAULTS["render.engine"]  # renderer of the RGB images: cycles | eevee
+    peel_colour: str = DEFAULTS["render.peel_colour"]  # Color_01 / peel_01: albedo | shaded (the last hit as lit)
     lighting: str = GENERATE["lighting"]  # auto | camera (the camera-relative lights) | environment (the panorama)
     source: dict = field(default_factory=lambda: {"kind": "procedural"})  # where the meshes come from
     split: dict = field(default_factory=dict)   # how instances were assigned to splits
@@ -106,10 +107,14 @@ class RenderSettings:
                           float(self.cx), float(self.cy))
 
     def record(self) -> dict:
-        """JSON-able dict: ``dataset.json``'s ``"config"``."""
+        """JSON-able dict: ``dataset.json``'s ``"config"``. ``peel_colour`` is recorded where it is
+        not the default (albedo): a config without it, as every dataset made before the option,
+        is albedo."""
         out = dataclasses.asdict(self)
         for key in ("azimuth", "elevation", "distance", "lights"):
             out[key] = list(out[key])
+        if out["peel_colour"] == DEFAULTS["render.peel_colour"]:
+            del out["peel_colour"]
         return out
 
 
