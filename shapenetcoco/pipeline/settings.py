@@ -26,14 +26,15 @@ LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs pa
 # --quality: render-quality keys put over the variant's preset ("default": the preset as it is);
 # PSNR on the object's pixels against a 1024-sample render: benchmarks/README.md, "RGB quality"
 QUALITY: dict[str, dict[str, Any]] = {
-    "draft": {"samples": 8},
+    "draft": {"samples": 8, "sampling_pattern": "tabulated_sobol"},  # blue noise loses at 8 samples
     "default": {},
     "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024, "sampling_pattern": "blue_noise"},
 }
-QUALITY_HELP = ("RGB render quality over the preset: draft 8 samples; default the preset (16 samples); high 32 "
-                "samples, the accurate denoiser prefilter, blue-noise sampling, a finer panorama importance map. "
-                "PSNR of the object's pixels against 1024 samples, 640x480: coco draft 33.0 dB, default 34.6 dB, "
-                "high 37.4 dB; plain 33.0, 37.2, 41.4 dB. RGB time about 0.65x and 3x the default's "
+QUALITY_HELP = ("RGB render quality over the preset: draft 8 samples; default the preset (coco 14 samples with "
+                "blue-noise sampling, plain 16); high 32 samples, the accurate denoiser prefilter, blue-noise sampling, "
+                "a finer panorama importance map. PSNR of the object's pixels against 1024 samples, 640x480: coco "
+                "draft 33.0 dB, high 37.4 dB; plain 33.0, 37.2, 41.4 dB; coco default 33.4 dB against 512 samples, "
+                "0.1 dB below the 16 samples it replaced. RGB time about 0.65x and 3x the default's "
                 "(benchmarks/README.md). --samples and --denoise go over it.")
 
 
