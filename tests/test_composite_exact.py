@@ -91,3 +91,21 @@ def test_resampling_does_not_depend_on_its_block_size(monkeypatch):
         assert np.array_equal(resample.sample_clamped(pano, x, y, wrap_x=True), default)
     assert projection.project_pixels(pano, 100.0, 100.0, 50.0, 40.0, np.arange(3), np.arange(3),
                                      np.eye(3)).shape == (3, 3)
+
+
+def test_projection_is_the_same_from_call_to_call(panorama_spec):
+    """The same spec gives the same background bits whatever else the process allocated in
+    between (numpy 1.x's float32 arctan2 depends on where its arrays lie in memory; the
+    projection computes it in float64): supersampled and magnified views, 40 calls each."""
+    source, spec = panorama_spec
+    rng = np.random.default_rng(5)
+    for w, h, f in [(64, 48, 20.0), (160, 120, 150.0)]:
+        sp = dict(spec, camera=[f, f, (w - 1) / 2, (h - 1) / 2])
+        first = source.load(sp, w, h)
+        rows, cols = rng.integers(0, h, 700), rng.integers(0, w, 700)
+        at = source.load_at(sp, w, h, rows, cols)
+        for _ in range(40):
+            junk = [np.ones(int(n), np.float32) for n in rng.integers(1, 5000, 5)]  # move the heap about
+            assert np.array_equal(source.load(sp, w, h), first)
+            assert np.array_equal(source.load_at(sp, w, h, rows, cols), at)
+            del junk

@@ -755,8 +755,8 @@ def test_workers_default_to_auto(clean, tmp_path):
 
 
 def test_panorama_at_pixels_equals_the_whole_background():
-    """verify's projection at chosen pixels gives what BundledPanoramas.load gives there (up to
-    load's own run-to-run float32 rounding where it supersamples), at magnified and minified sizes."""
+    """verify's projection at chosen pixels gives what BundledPanoramas.load gives there, bit for
+    bit, at magnified and minified sizes."""
     from shapenetcoco.sources.backgrounds import BundledPanoramas, panoramas, projection
     from shapenetcoco.verify.background import panorama_at
 
@@ -769,12 +769,12 @@ def test_panorama_at_pixels_equals_the_whole_background():
             spec["pitch_deg"] = float(rng.uniform(-40, 80))
             whole = source.load(spec, width, height)
             rows, cols = rng.integers(0, height, 700), rng.integers(0, width, 700)
-            assert np.abs(panorama_at(source, spec, width, height, rows, cols) - whole[rows, cols]).max() < 1e-5
+            assert np.array_equal(panorama_at(source, spec, width, height, rows, cols), whole[rows, cols])
             pano = panoramas._read_panorama(str(source._path(spec)))
             R = source.camera_to_panorama(spec)
             v, u = np.mgrid[0:height, 0:width]
             every = projection.project_pixels(pano, *spec["camera"], u.ravel(), v.ravel(), R).reshape(height, width, 3)
-            assert np.abs(every - projection.project_panorama(pano, *spec["camera"], width, height, R)).max() < 1e-5
+            assert np.array_equal(every, projection.project_panorama(pano, *spec["camera"], width, height, R))
     with pytest.raises(Exception):  # a spec load refuses is refused the same way
         panorama_at(source, dict(spec, path="../escape.exr"), 32, 24, rows[:3] % 24, cols[:3] % 32)
 

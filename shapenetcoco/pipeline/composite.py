@@ -119,9 +119,11 @@ def composite(rgb: np.ndarray, alpha: np.ndarray, background) -> np.ndarray:
         bg = np.ones_like(rgb) if background is None else background.astype(np.float32)
         linear = rgb + bg * (1.0 - a)[..., None]
     else:
-        rows, cols = np.nonzero(a < 1.0)
-        linear = rgb.copy()
-        linear[rows, cols] = rgb[rows, cols] + background.at(rows, cols) * (1.0 - a[rows, cols])[:, None]
+        h, w = a.shape
+        flat = np.flatnonzero(a < 1.0)
+        linear = rgb.reshape(h * w, -1).copy()
+        linear[flat] += background.at(flat // w, flat % w) * (1.0 - a.reshape(-1)[flat])[:, None]
+        linear = linear.reshape(rgb.shape)
     return linear_to_srgb8(linear)
 
 

@@ -133,10 +133,20 @@ def directions_to_pixels(d: np.ndarray, pano_w: int, pano_h: int) -> tuple[np.nd
         d = d.astype(np.float64)
     x, y, z = d[..., 0], d[..., 1], d[..., 2]
     rho = np.hypot(x, y)
-    col = (0.5 - np.arctan2(y, x) / (2.0 * np.pi)) * pano_w
+    col = (0.5 - _atan2(y, x) / (2.0 * np.pi)) * pano_w
     col = np.mod(col, pano_w) - 0.5
-    row = (0.5 - np.arctan2(z, rho) / np.pi) * pano_h - 0.5
+    row = (0.5 - _atan2(z, rho) / np.pi) * pano_h - 0.5
     return col, row
+
+
+def _atan2(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``np.arctan2`` in the inputs' dtype, computed in float64 for float32 inputs: numpy 1.x's
+    float32 arctan2 gives results that depend on where its arrays lie in memory (its vector
+    and scalar paths differ in the last bit), so the same view could get another background
+    from one run to the next; float64, rounded to float32, is the same everywhere."""
+    if y.dtype == np.float32 and x.dtype == np.float32:
+        return np.arctan2(y.astype(np.float64), x.astype(np.float64)).astype(np.float32)
+    return np.arctan2(y, x)
 
 
 def _footprint(d: np.ndarray, du: np.ndarray, dv: np.ndarray, pano_w: int, pano_h: int) -> np.ndarray:
