@@ -15,6 +15,9 @@ them less):
 - ``W x 1``: W one-thread workers, each pinned to its own core (``--workers auto``
   for W = cores)
 - ``W x 1 no-pin``: the same, unpinned (the baseline for pinning, same run)
+- ``W x 1 one thread each``: the same with one driver thread per worker
+  (``SHAPENETCOCO_THREADS_PER_WORKER=1``; the default is two: one prepares and composites
+  while the other's instance renders)
 - with ``--before-rev REV``: ``before 1 x 1`` and ``before W x 1``, the same commands run
   by git revision REV (``git archive`` into a temporary folder, git state untouched), the
   baseline for the speed of a whole ``generate`` in the same run
@@ -40,13 +43,14 @@ FULL_VIEWS = 14_000 * 20  # ShapeNetCOCO: ~14,000 instances x 20 views
 PHASES = ("rgb", "peel", "peel_last", "write", "prepare", "finalize")
 
 
-def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool, cwd: Path = ROOT) -> dict:
+def run(out: Path, args: argparse.Namespace, workers: int, threads: int, pin: bool, cwd: Path = ROOT,
+        env: dict | None = None) -> dict:
     cmd = [sys.executable, "-m", "shapenetcoco.cli", "generate", str(out), "--limit", str(args.instances),
            "--categories", args.categories, "--views", str(args.views), "--width", str(args.width),
            "--height", str(args.height), "--workers", str(workers), "--threads", str(threads),
            "--no-progress", "--seed", "0"] + ([] if pin else ["--no-pin"])
     start = time.perf_counter()
-    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True)
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, env={**os.environ, **(env or {})})
     wall = time.perf_counter() - start
     timings = [json.loads(line) for line in (out / ".logs" / "timings.jsonl").read_text().splitlines()]
     run_log = json.loads((out / ".logs" / "runs.jsonl").read_text().splitlines()[-1])
@@ -78,7 +82,7 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0))
     configs = [("1 x cores", 1, cores, True), ("1 x 1", 1, 1, True)]
     for w in sorted({2, args.max_workers} - {1}):
-        configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False)]
+        configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False), (f"{w} x 1 one thread each", w, 1, True)]
     if args.before_rev:
         configs += [("before 1 x 1", 1, 1, True), (f"before {args.max_workers} x 1", args.max_workers, 1, True)]
     if args.only:
@@ -93,7 +97,8 @@ def main() -> None:
         for rep in range(args.repeats):
             for label, workers, threads, pin in configs:
                 cwd = before if label.startswith("before") else ROOT
-                r = run(Path(tmp) / f"{label.replace(' ', '_')}_{rep}", args, workers, threads, pin, cwd)
+                env = {"SHAPENETCOCO_THREADS_PER_WORKER": "1"} if label.endswith("one thread each") else None
+                r = run(Path(tmp) / f"{label.replace(' ', '_').replace(',', '')}_{rep}", args, workers, threads, pin, cwd, env)
                 runs[label].append(r)
                 print(f"[{rep + 1}/{args.repeats}] {label:14s} {r['views_per_s']:.3f} views/s "
                       f"({r['views']} views in {r['wall_s']:.1f} s)", flush=True)

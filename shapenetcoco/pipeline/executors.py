@@ -31,8 +31,16 @@ OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 
 #: Driver threads per Blender worker: while one thread's instance renders, another prepares
 #: the next (mesh, plan, backgrounds) and composites the last, so the worker never waits for
-#: the driver (benchmarks/README.md, "Throughput").
+#: the driver (benchmarks/README.md, "Throughput"; SHAPENETCOCO_THREADS_PER_WORKER sets it for
+#: measurements).
 THREADS_PER_WORKER = 2
+
+
+def threads_per_worker() -> int:
+    try:
+        return max(1, int(os.environ.get("SHAPENETCOCO_THREADS_PER_WORKER", THREADS_PER_WORKER)))
+    except ValueError:
+        return THREADS_PER_WORKER
 
 
 class WorkerPool:
@@ -121,7 +129,7 @@ class LocalExecutor:
                     on_result(item, built, None)
 
         try:
-            threads = min(len(items), max(1, self.workers) * THREADS_PER_WORKER)
+            threads = min(len(items), max(1, self.workers) * threads_per_worker())
             if threads <= 1:
                 for item in items:
                     task(item)
