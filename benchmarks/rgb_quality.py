@@ -40,7 +40,6 @@ import common  # noqa: E402
 
 from shapenetcoco.pipeline.job import RAW_PEEL, raw_name
 from shapenetcoco.pipeline import composite  # noqa: E402
-from shapenetcoco.dataset.exr import read_channels  # noqa: E402
 from shapenetcoco.pipeline.blender import WorkerProcess  # noqa: E402
 from shapenetcoco import options  # noqa: E402
 from shapenetcoco.pipeline.settings import QUALITY  # noqa: E402
@@ -137,10 +136,10 @@ def images(job, meta, backgrounds, folder: Path):
     out = []
     for view in job["views"]:
         i = view["index"]
-        rgb = composite.read_raw_rgb(folder, i, (job["render"]["height"], job["render"]["width"]))
+        rgb = composite.read_raw_rgb(folder, i)
         image = composite.composite(np.stack([rgb[c] for c in "RGB"], -1), rgb["A"], backgrounds[i])
         peel = folder / raw_name(RAW_PEEL, i)
-        mask = np.rint(read_channels(peel)["hits.X"]) >= 1 if peel.exists() else None
+        mask = np.rint(composite.read_raw(peel)["hits.X"]) >= 1 if peel.exists() else None
         out.append((image, mask))
     return out
 

@@ -149,10 +149,11 @@ def peel_channel(name: str) -> bool:
 
 
 def render_box(scene, path: str, multilayer: bool, box: tuple, width: int, height: int, keep,
-               fix=None) -> tuple[float, float]:
+               fix=None, box_only: bool = False) -> tuple[float, float]:
     """Render only the pixels of ``box`` and write a full-size, exactly aligned EXR at ``path``
     (zero outside the box) holding the channels ``keep`` accepts; ``fix(channels)`` may
-    amend them first. Returns (render seconds, seconds to read back, paste and write)."""
+    amend them first. With ``box_only`` the EXR holds the box alone, placed by its box file
+    (:func:`write_box`). Returns (render seconds, seconds to read back, paste and write)."""
     scratch = path[:-len(".exr")] + "_crop.exr"
     set_border(scene, box, width, height)
     seconds = render_to(scene, scratch, multilayer)
@@ -165,24 +166,34 @@ def render_box(scene, path: str, multilayer: bool, box: tuple, width: int, heigh
         if array.shape != (y1 - y0, x1 - x0):
             raise RuntimeError(f"border render of {path} is {array.shape[1]}x{array.shape[0]} pixels, "
                                f"expected the box {x1 - x0}x{y1 - y0}")
+        if box_only:
+            channels[name] = array
+            continue
         full = np.zeros((height, width), np.float32)
         full[y0:y1, x0:x1] = array
         channels[name] = full
     if fix is not None:
         fix(channels)
     write_channels(path, channels, compression="none")
+    if box_only:
+        write_box(path, box, width, height)
     os.remove(scratch)
     return seconds, time.perf_counter() - start
 
 
+def write_box(path: str, box: tuple, width: int, height: int) -> None:
+    """The box file beside a raw render of the object's box only (``<path>.box``): where its
+    pixels lie in the ``width`` x ``height`` image (``composite.read_raw`` places them)."""
+    with open(path + RAW_BOX_SUFFIX, "w") as f:
+        json.dump({"box": [int(v) for v in box], "size": [int(width), int(height)]}, f)
+
+
 def render_crop(scene, path: str, box: tuple, width: int, height: int) -> float:
     """Render only the pixels of ``box`` into ``path`` as Cycles writes them (box-sized RGBA),
-    with the box beside it (``<path>.box``: ``composite.read_raw_rgb`` places it in the image).
-    Returns the render's seconds."""
+    with its box file (:func:`write_box`). Returns the render's seconds."""
     set_border(scene, box, width, height)
     seconds = render_to(scene, path, False)
-    with open(path + RAW_BOX_SUFFIX, "w") as f:
-        json.dump([int(v) for v in box], f)
+    write_box(path, box, width, height)
     return seconds
 
 
@@ -350,6 +361,8 @@ def peel_views(job, scene, world, objects, vertices, cam, timings: dict, per_vie
         timings["peel"] += peel_per_layer(scene, cam, views, raw, width, height, count_image,
                                           place_camera=place_camera, render_to=render_to)
         views = []
+    # the box alone, placed by the driver; the shaded peel colour (shade.py) rewrites whole images
+    box_only = crop and settings["peel_colour"] != "shaded"
     for view in views:
         cpu = time.process_time()
         place_camera(cam, view, width, height)
@@ -358,7 +371,8 @@ def peel_views(job, scene, world, objects, vertices, cam, timings: dict, per_vie
         if mode == "portal":
             misses = []
             first, last = render_box(scene, out, True, box, width, height, peel_channel,
-                                     fix=lambda channels: misses.append(fill_misses(channels, layers)))
+                                     fix=lambda channels: misses.append(fill_misses(channels, layers)),
+                                     box_only=box_only)
             timings["peel_misses"] += sum(misses)
         else:
             first, last = two_pass_view(scene, view, raw, out, box, width, height, count_image)

@@ -22,6 +22,7 @@ from scipy import ndimage
 from conftest import ROOT, SMALL, instances, render_job, run_cli
 from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, raw_name
 from shapenetcoco.dataset.exr import read_channels
+from shapenetcoco.pipeline import composite
 from shapenetcoco.geometry.colour import linear_to_srgb
 from shapenetcoco.sources.backgrounds import open_source
 
@@ -291,8 +292,8 @@ def test_rgb_alpha_matches_mask(tmp_path, real_meshes):
     job, _, _ = plan.build_job(item, mesh, config, str(tmp_path / "raw"))
     render_job(job, tmp_path)
     for view in range(2):
-        alpha = read_channels(tmp_path / "raw" / raw_name(RAW_RGB, view))["A"]
-        mask = read_channels(tmp_path / "raw" / raw_name(RAW_PEEL, view))["hits.X"] > 0.5
+        alpha = composite.read_raw(tmp_path / "raw" / raw_name(RAW_RGB, view))["A"]
+        mask = composite.read_raw(tmp_path / "raw" / raw_name(RAW_PEEL, view))["hits.X"] > 0.5
         assert mask.sum() > 100
         assert (alpha[ndimage.binary_erosion(mask, iterations=2)] > 0.99).all()
         assert (alpha[~ndimage.binary_dilation(mask, iterations=2)] < 0.01).all()

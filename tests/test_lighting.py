@@ -16,7 +16,7 @@ import pytest
 import trimesh
 
 from conftest import render_job
-from shapenetcoco.dataset.exr import read_channels
+from shapenetcoco.pipeline import composite
 from shapenetcoco.pipeline.job import JOB_VERSION, RAW_RGB, JobError, check_job, raw_name
 
 W, H = 64, 48
@@ -73,7 +73,7 @@ def test_rotating_the_panorama_moves_the_lit_side(tmp_path):
     render_job(job, tmp_path)
     thirds = []
     for view in range(3):
-        rgb = read_channels(tmp_path / "raw" / raw_name(RAW_RGB, view))
+        rgb = composite.read_raw(tmp_path / "raw" / raw_name(RAW_RGB, view))
         lum = (rgb["R"] + rgb["G"] + rgb["B"]) / 3
         mask = rgb["A"] > 0.99
         cols = np.nonzero(mask.any(0))[0]
@@ -130,7 +130,7 @@ def test_planned_lighting_agrees_with_the_background(tmp_path):
         assert view_meta["lighting"]["mode"] == "environment" and view["lights"] == []
         if np.hypot(light[0], light[1]) < 0.5:  # light mostly along the optical axis: no side to see
             continue
-        rgb = read_channels(tmp_path / "raw" / raw_name(RAW_RGB, view["index"]))
+        rgb = composite.read_raw(tmp_path / "raw" / raw_name(RAW_RGB, view["index"]))
         lum, mask = (rgb["R"] + rgb["G"] + rgb["B"]) * (rgb["A"] > 0.99), rgb["A"] > 0.99
         rows, cols = np.nonzero(mask)
         weights = lum[rows, cols]

@@ -23,7 +23,6 @@ import trimesh
 from PIL import Image
 
 from conftest import SMALL, instances, render_job, run_cli
-from shapenetcoco.dataset.exr import read_channels
 from shapenetcoco.pipeline import composite
 from shapenetcoco.pipeline.job import (JOB_VERSION, PASS_ALBEDO_LAST, PASS_HITS, RAW_PEEL, JobError,
                                        check_job, raw_name)
@@ -106,10 +105,9 @@ def test_shaded_equals_a_render_of_the_last_hit_surface_alone(tmp_path):
         timings = render_job(job, tmp_path / name)
         if name == "a":
             assert len(timings["per_view"]["shade"]) == 1 and timings["shade"] > 0
-    peel = read_channels(tmp_path / "raw_shaded" / raw_name(RAW_PEEL, 0))
-    shape = peel[f"{PASS_HITS}.X"].shape  # the RGB raw renders hold the object's box: placed in the image
-    ref = composite.read_raw_rgb(tmp_path / "raw_reference", 0, shape)
-    other = composite.read_raw_rgb(tmp_path / "raw_reseeded", 0, shape)
+    peel = composite.read_raw(tmp_path / "raw_shaded" / raw_name(RAW_PEEL, 0))
+    ref = composite.read_raw_rgb(tmp_path / "raw_reference", 0)
+    other = composite.read_raw_rgb(tmp_path / "raw_reseeded", 0)
     mask = peel[f"{PASS_HITS}.X"] >= 1
     assert abs(mask.sum() / (math.pi * (F * 0.5 / 3.0) ** 2) - 1) < 0.1       # the sphere's disc
     assert (peel[f"{PASS_HITS}.X"][mask] == 2).mean() > 0.95                     # in and out
@@ -152,8 +150,8 @@ def test_shaded_differs_from_the_albedo_under_uneven_light(tmp_path):
     render_job(shaded, tmp_path / "a")
     timings = render_job(albedo, tmp_path / "b")
     assert "shade" not in timings and "shade" not in timings["per_view"]
-    a = read_channels(tmp_path / "raw_albedo" / raw_name(RAW_PEEL, 0))
-    s = read_channels(tmp_path / "raw_shaded" / raw_name(RAW_PEEL, 0))
+    a = composite.read_raw(tmp_path / "raw_albedo" / raw_name(RAW_PEEL, 0))
+    s = composite.read_raw(tmp_path / "raw_shaded" / raw_name(RAW_PEEL, 0))
     mask = erode(a[f"{PASS_HITS}.X"] >= 1, 2)
     grey = np.stack([a[f"{PASS_ALBEDO_LAST}.{c}"][mask] for c in "RGB"], -1)
     lit = np.stack([s[f"{PASS_ALBEDO_LAST}.{c}"][mask] for c in "RGB"], -1)

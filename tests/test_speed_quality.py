@@ -80,12 +80,12 @@ def test_cropped_renders_equal_the_whole_image(tmp_path, worker):
     assert timings["per_view"]["peel"] and all(t > 0 for t in timings["per_view"]["peel_last"])
     for view in job["views"]:
         i = view["index"]
-        a, b = read_channels(whole / raw_name(RAW_RGB, i)), composite.read_raw_rgb(box, i, (H, W))
+        a, b = read_channels(whole / raw_name(RAW_RGB, i)), composite.read_raw_rgb(box, i)
         assert a["A"].shape == b["A"].shape == (H, W)
         assert (box / (raw_name(RAW_RGB, i) + RAW_BOX_SUFFIX)).exists()  # the box alone was written
         for c in "RGBA":  # Cycles' samples do not depend on the border: the same pixels
             assert np.array_equal(a[c], b[c]), (i, c)
-        a, b = read_channels(whole / raw_name(RAW_PEEL, i)), read_channels(box / raw_name(RAW_PEEL, i))
+        a, b = read_channels(whole / raw_name(RAW_PEEL, i)), composite.read_raw(box / raw_name(RAW_PEEL, i))
         mask = np.rint(a["hits.X"]) >= 1
         assert mask.sum() > 100
         assert np.array_equal(np.rint(a["hits.X"]), np.rint(b["hits.X"])), i  # nothing lost outside the box
@@ -105,7 +105,7 @@ def test_one_render_peel_equals_two_renders_for_many_hits(tmp_path, worker):
     assert len(timings["per_view"]["peel"]) == len(job["views"])
     for view in job["views"]:
         i = view["index"]
-        a, b = read_channels(two / raw_name(RAW_PEEL, i)), read_channels(one / raw_name(RAW_PEEL, i))
+        a, b = composite.read_raw(two / raw_name(RAW_PEEL, i)), composite.read_raw(one / raw_name(RAW_PEEL, i))
         hits = np.rint(a["hits.X"])
         mask = hits >= 1
         assert hits.max() == 12

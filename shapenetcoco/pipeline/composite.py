@@ -1,7 +1,8 @@
 """Turn a worker's raw renders into the per-view files of the data contract.
 
 Inputs per view (``raw_dir``): ``rgb_<4-digit view>.exr`` (premultiplied linear RGBA) and
-``peel_<4-digit view>.exr`` (AOVs, see ``blender_scripts/worker.py``). Outputs: the
+``peel_<4-digit view>.exr`` (AOVs, see ``blender_scripts/worker.py``), each of the object's
+box alone where a box file lies beside it (:func:`read_raw`). Outputs: the
 ``contract.VIEW_FILES`` of the view.
 """
 
@@ -38,35 +39,41 @@ def nocs_png(nocs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def read_raw_rgb(raw_dir: Path, index: int, shape: tuple[int, int] | None) -> dict[str, np.ndarray]:
-    """The R, G, B, A channels of view ``index``'s raw RGB render, ``shape`` (H, W) each. The
-    worker writes only the object's box as Cycles rendered it, and the box ``[x0, y0, x1, y1]``
-    (pixels) beside it (``<raw>.box``); the image is zero outside it. A raw render without a
-    box file is the whole image."""
-    path = raw_dir / raw_name(RAW_RGB, index)
+def read_raw(path: Path) -> dict[str, np.ndarray]:
+    """The channels of a raw render, each ``(H, W)`` float32 for the whole image. The worker
+    writes the object's box alone where it can, with a box file beside it (``<raw>.box``:
+    ``{"box": [x0, y0, x1, y1], "size": [W, H]}``, pixels); the image is zero outside the box.
+    A raw render without a box file is the whole image."""
     channels = exr.read_channels(path)
     box_path = path.with_name(path.name + RAW_BOX_SUFFIX)
     if not box_path.exists():
         return channels
-    x0, y0, x1, y1 = (int(v) for v in json.loads(box_path.read_text()))
-    if shape is None:
-        raise exr.ExrError(f"raw render of view {index}: no image size to place its box in")
+    try:
+        placed = json.loads(box_path.read_text())
+        x0, y0, x1, y1 = (int(v) for v in placed["box"])
+        width, height = (int(v) for v in placed["size"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise exr.ExrError(f"box file {box_path} is unreadable ({exc}): truncated file, full disk?") from None
     full = {}
     for name, array in channels.items():
-        if array.shape != (y1 - y0, x1 - x0) or not (0 <= x0 < x1 <= shape[1] and 0 <= y0 < y1 <= shape[0]):
+        if array.shape != (y1 - y0, x1 - x0) or not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
             raise exr.ExrError(f"raw render {path} is {array.shape[1]}x{array.shape[0]} pixels, not its box "
-                               f"{[x0, y0, x1, y1]} in {shape[1]}x{shape[0]}: truncated file, full disk?")
-        full[name] = np.zeros(shape, np.float32)
+                               f"{[x0, y0, x1, y1]} in {width}x{height}: truncated file, full disk?")
+        full[name] = np.zeros((height, width), np.float32)
         full[name][y0:y1, x0:x1] = array
     return full
+
+
+def read_raw_rgb(raw_dir: Path, index: int) -> dict[str, np.ndarray]:
+    """The R, G, B, A channels of view ``index``'s raw RGB render, whole (:func:`read_raw`)."""
+    return read_raw(raw_dir / raw_name(RAW_RGB, index))
 
 
 def read_view(raw_dir: Path, index: int, layers: int, *, all_layers: bool = True) -> dict:
     """Raw maps of one view: (H, W) / (H, W, 3) float32 arrays and the (H, W) int32 hit count;
     with ``all_layers`` also ``nocs_k<k>``/``depth_k<k>`` of each of the ``layers`` peel layers."""
-    peel = exr.read_channels(raw_dir / raw_name(RAW_PEEL, index))
-    shape = next(iter(peel.values())).shape if peel else None
-    rgb = read_raw_rgb(raw_dir, index, shape)
+    peel = read_raw(raw_dir / raw_name(RAW_PEEL, index))
+    rgb = read_raw_rgb(raw_dir, index)
     first_nocs, first_depth = layer_pass("nocs", 0), layer_pass("depth", 0)
     needed = [f"{PASS_HITS}.X", f"{first_depth}.X", f"{PASS_DEPTH_LAST}.X"] + [
         f"{n}.{c}" for n in (first_nocs, PASS_NOCS_LAST, PASS_ALBEDO_LAST) for c in "RGB"]
