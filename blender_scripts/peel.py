@@ -226,9 +226,10 @@ def make_catcher(scene, centre, radius: float):
 def build_shaded_material(material, front_image):
     """``material`` as it shades, made transparent (to camera, shadow and bounce rays alike)
     wherever the shading point's camera depth (View Z Depth) lies below the threshold that
-    ``front_image`` holds (R channel, Window coordinates, Closest: any resolution, the frame's
-    aspect; 0 outside the image and off the mask, so there nothing is removed): the surfaces
-    in front of the last hit."""
+    ``front_image`` holds (R channel, Closest, at any resolution; 0 outside the image and off the
+    mask, so there nothing is removed), looked up at ``(Window - offset) * scale``: the surfaces
+    in front of the last hit. Returns (material, offset socket, scale socket): the caller sets
+    them per view to the box the map covers."""
     shaded = material.copy() if material is not None else bpy.data.materials.new("shaded")
     shaded.name = f"__shaded_{material.name if material else 'none'}"
     shaded.use_nodes = True
@@ -245,12 +246,15 @@ def build_shaded_material(material, front_image):
         bsdf.inputs["Base Color"].default_value = (0.7, 0.7, 0.7, 1.0)
         surface = bsdf.outputs[0]
     texcoord = g.new("ShaderNodeTexCoord")
+    # the map covers a box of the frame: (window - offset) * scale, set per view
+    shifted = g.math("SUBTRACT", texcoord.outputs["Window"], (0.0, 0.0, 0.0), vector=True)
+    boxed = g.math("MULTIPLY", shifted, (1.0, 1.0, 1.0), vector=True)
     front = g.new("ShaderNodeTexImage", image=front_image, interpolation="Closest", extension="CLIP")
-    g.links.new(texcoord.outputs["Window"], front.inputs["Vector"])
+    g.links.new(boxed, front.inputs["Vector"])
     channels = g.new("ShaderNodeSeparateColor")
     g.links.new(front.outputs["Color"], channels.inputs["Color"])
     view_z = g.new("ShaderNodeCameraData").outputs["View Z Depth"]
     in_front = g.math("MULTIPLY", g.math("LESS_THAN", view_z, channels.outputs["Red"]),
                       g.math("GREATER_THAN", view_z, 0.0))
     g.links.new(g.mix(in_front, surface, _transparent(g)), output.inputs["Surface"])
-    return shaded
+    return shaded, shifted.node.inputs[1], boxed.node.inputs[1]

@@ -2,7 +2,8 @@
 in Cycles"): after the peel, every view rendered once more with its own lights, world, samples
 and denoiser, every material transparent where the shading point lies in front of the pixel's
 last hit (``peel.build_shaded_material``), the threshold of "in front" from one more portal
-peel render of the last hit's depth at ``FRONT_SCALE`` x the image's resolution. Its colour,
+peel render of the last hit's depth at ``FRONT_SCALE`` x the image's resolution over the
+object's box (the map covers that box; Window coordinates are mapped onto it). Its colour,
 un-premultiplied, replaces ``albedo_last`` in ``peel_<view>.exr`` on the mask.
 
 Called by ``worker.py`` (which passes its render helpers: ``render_box``, ``render_to``).
@@ -19,7 +20,7 @@ import numpy as np
 from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb
 from shapenetcoco.pipeline.job import PASS_ALBEDO_LAST, PASS_DEPTH_LAST, PASS_HITS, RAW_PEEL, layer_pass, raw_name
 from peel import CATCHER_NAME, build_shaded_material
-from scene_setup import (MAX_TRANSPARENT_BOUNCES, object_box, place_camera, place_lights, set_environment,
+from scene_setup import (MAX_TRANSPARENT_BOUNCES, object_box, place_camera, place_lights, set_border, set_environment,
                          set_shading_quality)
 
 FRONT_IMAGE_NAME = "__peel_front"
@@ -47,10 +48,11 @@ def front_threshold(depth: np.ndarray, mask: np.ndarray, diagonal: float) -> np.
     return np.where(mask, d - 0.5 * spread - FRONT_TOLERANCE * diagonal, 0.0).astype(np.float32)
 
 
-def fine_depth(scene, cam, view, box, width: int, height: int, raw: str, render_box) -> tuple[np.ndarray, np.ndarray]:
-    """(last-hit depth, mask) of ``view`` at ``FRONT_SCALE`` x the image's resolution over ``box``,
-    from a portal peel render (its materials and catcher in place): the same camera with its
-    intrinsics scaled, so the map covers the same frame."""
+def fine_depth(scene, cam, view, box, width: int, height: int, raw: str, render_to) -> tuple[np.ndarray, np.ndarray]:
+    """(last-hit depth, mask) of ``view`` at ``FRONT_SCALE`` x the image's resolution over ``box``
+    only (arrays of the box's size times the scale), from a portal peel render (its materials and
+    catcher in place): the same camera with its intrinsics scaled, so the map covers the same
+    frame."""
     s = FRONT_SCALE
     render = scene.render
     render.resolution_x, render.resolution_y = width * s, height * s
@@ -62,11 +64,15 @@ def fine_depth(scene, cam, view, box, width: int, height: int, raw: str, render_
     path = os.path.join(raw, f"fine_{view['index']:04d}.exr")
     wanted = (f"{PASS_HITS}.X", f"{PASS_DEPTH_LAST}.X", f"{layer_pass('depth', 0)}.X")
     try:
-        render_box(scene, path, True, (x0 * s, y0 * s, x1 * s, y1 * s), width * s, height * s, lambda n: n in wanted)
+        set_border(scene, (x0 * s, y0 * s, x1 * s, y1 * s), width * s, height * s)
+        render_to(scene, path, True)
         channels = read_channels(path)
     finally:
         render.resolution_x, render.resolution_y = width, height
     os.remove(path)
+    shape = ((y1 - y0) * s, (x1 - x0) * s)
+    if channels[wanted[0]].shape != shape:
+        raise RuntimeError(f"border render of the last hit's depth is {channels[wanted[0]].shape}, expected {shape}")
     mask = channels[wanted[0]] >= 0.5
     depth = channels[wanted[1]]
     # a returning ray that missed a grazing silhouette (fill_misses): the first hit, nearer, keeps more opaque
@@ -91,10 +97,10 @@ def shade_views(job, scene, world, objects, originals, vertices, cam, lights, ti
     for view in job["views"]:  # the peel's materials and catcher still in place
         start, cpu = time.perf_counter(), time.process_time()
         box = object_box(vertices, view, width, height, margin) if vertices is not None else full
-        depth, mask = fine_depth(scene, cam, view, box, width, height, raw, render_box)
+        depth, mask = fine_depth(scene, cam, view, box, width, height, raw, render_to)
         # a new file name per view: a changed filepath reaches Cycles' persistent data
-        fronts[view["index"]] = os.path.join(raw, f"front_{view['index']:04d}.exr")
-        write_grey_rgb(fronts[view["index"]], front_threshold(depth, mask, diagonal))
+        fronts[view["index"]] = (os.path.join(raw, f"front_{view['index']:04d}.exr"), box)
+        write_grey_rgb(fronts[view["index"]][0], front_threshold(depth, mask, diagonal))
         fine_seconds[view["index"]] = time.perf_counter() - start
         fine_cpu[view["index"]] = time.process_time() - cpu
     timings["shade_depth"] = sum(fine_seconds.values())  # part of "shade"
@@ -112,7 +118,7 @@ def shade_views(job, scene, world, objects, originals, vertices, cam, lights, ti
     scene.cycles.transparent_max_bounces = MAX_TRANSPARENT_BOUNCES  # through every surface in front
     scene.cycles.min_transparent_bounces = MAX_TRANSPARENT_BOUNCES
     front_path = os.path.join(raw, "front.exr")
-    write_grey_rgb(front_path, np.zeros((height * FRONT_SCALE, width * FRONT_SCALE), np.float32))
+    write_grey_rgb(front_path, np.zeros((1, 1), np.float32))
     front_image = bpy.data.images.load(front_path)
     front_image.name = FRONT_IMAGE_NAME
     front_image.colorspace_settings.name = "Non-Color"
@@ -122,7 +128,7 @@ def shade_views(job, scene, world, objects, originals, vertices, cam, lights, ti
             key = original.name if original else None
             if key not in cache:
                 cache[key] = build_shaded_material(original, front_image)
-            slot.material = cache[key]
+            slot.material = cache[key][0]
     timings["setup"] += time.perf_counter() - t1
     rgb_margin = int(settings["crop_margin"])
     seconds_of: dict[int, float] = {}
@@ -133,9 +139,12 @@ def shade_views(job, scene, world, objects, originals, vertices, cam, lights, ti
         peel_path = os.path.join(raw, raw_name(RAW_PEEL, index))
         channels = read_channels(peel_path)
         mask = channels[f"{PASS_HITS}.X"] >= 0.5
-        view_front = fronts[index]
+        view_front, (x0, y0, x1, y1) = fronts[index]
         front_image.filepath = view_front
         front_image.reload()
+        for _, offset, scale in cache.values():  # the map covers the view's box: Window -> its [0, 1]
+            offset.default_value = (x0 / width, (height - y1) / height, 0.0)
+            scale.default_value = (width / (x1 - x0), height / (y1 - y0), 1.0)
         place_camera(cam, view, width, height)
         lights = place_lights(scene, view["lights"], lights)
         set_environment(world, view.get("environment"))

@@ -70,7 +70,7 @@ def sphere_jobs(tmp_path):
     # one light up and to the left of the camera: the inside of the back half is lit unevenly
     lights = [{"matrix_world": look_at_light([-1.2, 1.0, 2.5]), "energy": 30.0, "size": 0.5,
                "color": [1.0, 0.9, 0.8]}]
-    render = {"width": W, "height": H, "samples": 16, "denoise": "fast", "max_bounces": 3, "layers": 1,
+    render = {"width": W, "height": H, "samples": 16, "denoise": "fast", "max_bounces": 3, "layers": 1, "crop": True,
               "seed": 7, "clip_start": 1.0, "clip_end": 5.0}
     views = [{"index": 0, "K": K, "world_to_camera": w2c, "lights": lights}]
     base = {"version": JOB_VERSION, "key": "test/sphere", "nocs": {"centre": [0.0, 0.0, 0.0], "diagonal": math.sqrt(3.0)},
