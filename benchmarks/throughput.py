@@ -15,9 +15,9 @@ them less):
 - ``W x 1``: W one-thread workers, each pinned to its own core (``--workers auto``
   for W = cores)
 - ``W x 1 no-pin``: the same, unpinned (the baseline for pinning, same run)
-- ``W x 1 one thread each``: the same with one driver thread per worker
-  (``SHAPENETCOCO_THREADS_PER_WORKER=1``; the default is two: one prepares and composites
-  while the other's instance renders)
+- ``W x 1 two threads each``: the same with two driver threads per worker
+  (``SHAPENETCOCO_THREADS_PER_WORKER=2``: one prepares and composites while the other's
+  instance renders; the default is one)
 - with ``--before-rev REV``: ``before 1 x 1`` and ``before W x 1``, the same commands run
   by git revision REV (``git archive`` into a temporary folder, git state untouched), the
   baseline for the speed of a whole ``generate`` in the same run
@@ -82,7 +82,7 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0))
     configs = [("1 x cores", 1, cores, True), ("1 x 1", 1, 1, True)]
     for w in sorted({2, args.max_workers} - {1}):
-        configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False), (f"{w} x 1 one thread each", w, 1, True)]
+        configs += [(f"{w} x 1", w, 1, True), (f"{w} x 1 no-pin", w, 1, False), (f"{w} x 1 two threads each", w, 1, True)]
     if args.before_rev:
         configs += [("before 1 x 1", 1, 1, True), (f"before {args.max_workers} x 1", args.max_workers, 1, True)]
     if args.only:
@@ -97,7 +97,7 @@ def main() -> None:
         for rep in range(args.repeats):
             for label, workers, threads, pin in configs:
                 cwd = before if label.startswith("before") else ROOT
-                env = {"SHAPENETCOCO_THREADS_PER_WORKER": "1"} if label.endswith("one thread each") else None
+                env = {"SHAPENETCOCO_THREADS_PER_WORKER": "2"} if label.endswith("two threads each") else None
                 r = run(Path(tmp) / f"{label.replace(' ', '_').replace(',', '')}_{rep}", args, workers, threads, pin, cwd, env)
                 runs[label].append(r)
                 print(f"[{rep + 1}/{args.repeats}] {label:14s} {r['views_per_s']:.3f} views/s "

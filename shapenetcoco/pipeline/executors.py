@@ -29,11 +29,12 @@ EXECUTORS = ("local", "ray")  # --executor
 OnResult = Callable[[MeshItem, Built | None, BaseException | None], None]
 
 
-#: Driver threads per Blender worker: while one thread's instance renders, another prepares
-#: the next (mesh, plan, backgrounds) and composites the last, so the worker never waits for
-#: the driver (benchmarks/README.md, "Throughput"; SHAPENETCOCO_THREADS_PER_WORKER sets it for
-#: measurements).
-THREADS_PER_WORKER = 2
+#: Driver threads per Blender worker. With two, one thread prepares the next instance and
+#: composites the last while the other's instance renders, so a worker never waits for the
+#: driver; on 2 cores that ran 4 % slower than one (the driver's work then competes with both
+#: workers; benchmarks/README.md, "Throughput"), so one is the default and
+#: SHAPENETCOCO_THREADS_PER_WORKER=2 asks for two.
+THREADS_PER_WORKER = 1
 
 
 def threads_per_worker() -> int:
@@ -89,7 +90,7 @@ class WorkerPool:
 
 
 class LocalExecutor:
-    """``workers`` long-lived Blender processes, fed by ``THREADS_PER_WORKER`` driver threads
+    """``workers`` long-lived Blender processes, fed by ``threads_per_worker()`` driver threads
     each (``WorkerPool``)."""
 
     def __init__(self, workers: int, threads: int, memory_limit_mb: int | None, log_dir: Path,
