@@ -158,6 +158,38 @@ def procedural_dataset(tmp_path_factory) -> Path:
     return out
 
 
+#: two instances, two views each: the run that test_kills and test_generate interrupt and resume
+INTERRUPTED_ARGS = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "21", *SMALL]
+
+
+@pytest.fixture(scope="session")
+def uninterrupted(tmp_path_factory) -> Path:
+    """INTERRUPTED_ARGS run once without interruption: what every resumed run must equal."""
+    out = tmp_path_factory.mktemp("kills") / "full"
+    run_cli("generate", out, *INTERRUPTED_ARGS, check=0)
+    return out
+
+
+def card_command(out: Path) -> list[str]:
+    """The equivalent command that OUT's dataset card (README.md) gives, split into words."""
+    import shlex
+
+    block = (out / "README.md").read_text().split("```bash\n", 1)[1].split("```", 1)[0]
+    return shlex.split(block.replace("\\\n", " "))
+
+
+@pytest.fixture(scope="session")
+def procedural_again(procedural_dataset, tmp_path_factory) -> Path:
+    """procedural_dataset made again, by the command its card gives, on two workers: the same
+    seed must give the same dataset (test_generate), and the card's command the same config and
+    files (test_export)."""
+    args = card_command(procedural_dataset)
+    assert args[:3] == ["shapenetcoco", "generate", "OUT"], args
+    out = tmp_path_factory.mktemp("ds") / "again"
+    run_cli("generate", out, *args[3:], "--workers", "2", "--no-progress", check=0)
+    return out
+
+
 def instances(out: Path) -> list[dict]:
     return [json.loads(line) for line in (out / "manifest.jsonl").read_text().splitlines() if line.strip()]
 
@@ -187,16 +219,16 @@ def instances(out: Path) -> list[dict]:
 # Blender run outside WorkerProcess (`blender_scripts/devices.py`, the CLI's --device probe) is
 # not seen by the hook.
 
-# fixtures whose setup starts Blender (their users are Blender tests): procedural_dataset and
-# real_dataset here; in the modules test_original_compat (offset_dataset), test_preview (plain,
-# coco), test_model (tiny), test_reference_output (outputs),
+# fixtures whose setup starts Blender (their users are Blender tests): procedural_dataset,
+# procedural_again, uninterrupted and real_dataset here; in the modules test_original_compat (offset_dataset),
+# test_preview (plain, coco), test_model (tiny), test_reference_output (outputs),
 # test_verify (clean), test_scale (single), test_speed_quality (worker), test_cli_rough_edges
-# (oriented), faults/test_hostile_inputs (hostile), faults/test_kills (uninterrupted),
+# (oriented), faults/test_hostile_inputs (hostile),
 # faults/test_merge_safety (merge_shards),
 # faults/test_texture_paths (rendered), faults/test_record_checks (recorded). real_meshes only unpacks meshes: not one of them.
-BLENDER_FIXTURES = {"procedural_dataset", "real_dataset", "offset_dataset", "plain", "coco", "tiny", "outputs",
-                    "clean", "single", "worker", "oriented", "hostile", "uninterrupted", "rendered", "merge_shards",
-                    "recorded"}
+BLENDER_FIXTURES = {"procedural_dataset", "procedural_again", "real_dataset", "offset_dataset", "plain", "coco",
+                    "tiny", "outputs", "clean", "single", "worker", "oriented", "hostile", "uninterrupted",
+                    "rendered", "merge_shards", "recorded"}
 NO_BLENDER, BLENDER_LOG = "SHAPENETCOCO_NO_BLENDER", "SHAPENETCOCO_BLENDER_LOG"
 _EXPLICIT = pytest.StashKey[bool]()  # marked by its own, its param's, its class's or its module's marker
 _LOG_AT = pytest.StashKey[int]()  # size of the log when the test's setup began

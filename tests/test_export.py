@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import shlex
 import shutil
 import subprocess
 from pathlib import Path
@@ -18,7 +17,7 @@ import numpy as np
 import pytest
 
 import shapenetcoco
-from conftest import run_cli
+from conftest import card_command, cli_error, run_cli
 from faults.test_disk_and_out import tmpfs
 from shapenetcoco.dataset import card, contract
 from shapenetcoco.export.common import parse_shard_size, sample_key
@@ -176,20 +175,30 @@ def test_xnocs_is_the_original_layout_byte_for_byte(procedural_dataset, exported
         assert len(list(dest.glob(f"*/*/*/{pattern}"))) == len(views)
 
 
+def exported_in_process(*args) -> None:
+    """``shapenetcoco export ARGS --no-progress`` in this process (no interpreter started per export)."""
+    from click.testing import CliRunner
+
+    from shapenetcoco import cli
+
+    result = CliRunner().invoke(cli.main, ["export", *map(str, args), "--no-progress"])
+    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
+
+
 def test_same_input_same_bytes_and_reexport(procedural_dataset, exported, tmp_path):
-    for fmt in FORMATS:
+    for fmt in FORMATS:  # the fixture's exports ran as processes of their own: same bytes either way
         again = tmp_path / fmt
-        run_cli("export", procedural_dataset, again, "--format", fmt, "--no-progress", check=0)
+        exported_in_process(procedural_dataset, again, "--format", fmt)
         assert tree(again) == tree(exported[fmt]), fmt
     # an earlier export's DEST is ours: exported again with other shards, the files it no longer makes go
     dest = tmp_path / "webdataset"
-    run_cli("export", procedural_dataset, dest, "--format", "webdataset", "--shard-size", "1", "--no-progress", check=0)
+    exported_in_process(procedural_dataset, dest, "--format", "webdataset", "--shard-size", "1")
     assert len(list(dest.glob("*.tar"))) == sum(r["views"] for r in records_by_key(procedural_dataset).values())
-    run_cli("export", procedural_dataset, dest, "--format", "webdataset", "--no-progress", check=0)
+    exported_in_process(procedural_dataset, dest, "--format", "webdataset")
     assert tree(dest) == tree(exported["webdataset"])
     # a user's file in our DEST stays
     (dest / "notes.txt").write_text("mine\n")
-    run_cli("export", procedural_dataset, dest, "--format", "webdataset", "--no-progress", check=0)
+    exported_in_process(procedural_dataset, dest, "--format", "webdataset")
     assert (dest / "notes.txt").read_text() == "mine\n"
 
 
@@ -199,23 +208,29 @@ def one_line(result, code: int, needle: str) -> None:
 
 
 def test_dest_rules(procedural_dataset, tmp_path):
+    """Each refusal is one line and exit 2 (in process: the CLI's own handling, no interpreter
+    started per refusal); a DEST that is an empty folder is taken, in a real process."""
+
+    def refused(*args, needle: str) -> None:
+        line = cli_error("export", *args)
+        assert needle in line, line
+
     out = procedural_dataset
-    one_line(run_cli("export", out, out / "inside", "--format", "parquet"), 2, "lies inside OUT")
-    one_line(run_cli("export", out, out, "--format", "parquet"), 2, "lies inside OUT")
-    one_line(run_cli("export", out, out.parent, "--format", "parquet"), 2, "holds OUT")
+    refused(out, out / "inside", "--format", "parquet", needle="lies inside OUT")
+    refused(out, out, "--format", "parquet", needle="lies inside OUT")
+    refused(out, out.parent, "--format", "parquet", needle="holds OUT")
     (tmp_path / "file").write_text("x")
-    one_line(run_cli("export", out, tmp_path / "file", "--format", "xnocs"), 2, "is a file, not a folder")
+    refused(out, tmp_path / "file", "--format", "xnocs", needle="is a file, not a folder")
     (tmp_path / "theirs").mkdir()
     (tmp_path / "theirs" / "data.bin").write_text("x")
-    one_line(run_cli("export", out, tmp_path / "theirs", "--format", "webdataset"), 2, "not made by shapenetcoco export")
-    one_line(run_cli("export", out, tmp_path / "no" / "dest", "--format", "webdataset"), 2, "does not exist")
+    refused(out, tmp_path / "theirs", "--format", "webdataset", needle="not made by shapenetcoco export")
+    refused(out, tmp_path / "no" / "dest", "--format", "webdataset", needle="does not exist")
     (tmp_path / "link").symlink_to(tmp_path / "theirs")
-    one_line(run_cli("export", out, tmp_path / "link", "--format", "webdataset"), 2, "symbolic link")
-    one_line(run_cli("export", tmp_path / "theirs", tmp_path / "d", "--format", "webdataset"), 2, "not a dataset")
-    one_line(run_cli("export", out, tmp_path / "d", "--format", "xnocs", "--shuffle", "1"), 2, "--shuffle")
-    one_line(run_cli("export", out, tmp_path / "d", "--format", "parquet", "--shard-size", "5 parsecs"), 2,
-             "--shard-size")
-    one_line(run_cli("export", out, tmp_path / "d", "--format", "parquet", "--maps", "rgb,normals"), 2, "normals")
+    refused(out, tmp_path / "link", "--format", "webdataset", needle="symbolic link")
+    refused(tmp_path / "theirs", tmp_path / "d", "--format", "webdataset", needle="not a dataset")
+    refused(out, tmp_path / "d", "--format", "xnocs", "--shuffle", "1", needle="--shuffle")
+    refused(out, tmp_path / "d", "--format", "parquet", "--shard-size", "5 parsecs", needle="--shard-size")
+    refused(out, tmp_path / "d", "--format", "parquet", "--maps", "rgb,normals", needle="normals")
     assert not (tmp_path / "d").exists() and not (tmp_path / "no").exists()
     (tmp_path / "empty").mkdir()
     run_cli("export", out, tmp_path / "empty", "--format", "xnocs", "--no-progress", check=0)
@@ -273,14 +288,11 @@ def test_the_card_in_out_and_in_each_export(procedural_dataset, exported, tmp_pa
     assert not report.all_problems() and any(n.check == "card" for n in report.all_notes())
 
 
-def test_the_cards_command_makes_the_same_dataset(procedural_dataset, tmp_path):
-    """The card's equivalent command, run, gives the same config and the same files."""
-    text = (procedural_dataset / "README.md").read_text()
-    block = text.split("```bash\n", 1)[1].split("```", 1)[0]
-    args = shlex.split(block.replace("\\\n", " "))
-    assert args[:3] == ["shapenetcoco", "generate", "OUT"]
-    again = tmp_path / "again"
-    run_cli("generate", again, *args[3:], "--no-progress", check=0)
+def test_the_cards_command_makes_the_same_dataset(procedural_dataset, procedural_again):
+    """The card's equivalent command, run (conftest's procedural_again), gives the same config and
+    the same files."""
+    assert card_command(procedural_dataset)[:3] == ["shapenetcoco", "generate", "OUT"]
+    again = procedural_again
     meta = [json.loads((d / "dataset.json").read_text()) for d in (procedural_dataset, again)]
     assert meta[0]["config"] == meta[1]["config"]
     assert (again / "manifest.jsonl").read_bytes() == (procedural_dataset / "manifest.jsonl").read_bytes()

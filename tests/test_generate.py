@@ -19,7 +19,7 @@ import pytest
 from PIL import Image
 from scipy import ndimage
 
-from conftest import ROOT, SMALL, instances, render_job, run_cli
+from conftest import INTERRUPTED_ARGS, ROOT, SMALL, instances, render_job, run_cli
 from shapenetcoco.pipeline.job import RAW_PEEL, RAW_RGB, raw_name
 from shapenetcoco.dataset.exr import read_channels
 from shapenetcoco.pipeline import composite
@@ -91,10 +91,9 @@ def test_unity_pose_round_trip(procedural_dataset):
     np.testing.assert_allclose(np.linalg.inv(camera["world_to_camera"]), camera["camera_to_world"], atol=1e-9)
 
 
-def test_same_seed_same_dataset(procedural_dataset, tmp_path):
-    again = tmp_path / "again"
-    run_cli("generate", again, "--limit", "1", "--views", "3", "--seed", "5", "--workers", "2", *SMALL, check=0)
-    assert checksums(again) == checksums(procedural_dataset)
+def test_same_seed_same_dataset(procedural_dataset, procedural_again, tmp_path):
+    # procedural_again: the same seed and settings (its card's command), on two workers
+    assert checksums(procedural_again) == checksums(procedural_dataset)
     other = tmp_path / "other"
     run_cli("generate", other, "--limit", "1", "--views", "3", "--seed", "6", "--categories", "cars",
             *SMALL, check=0)
@@ -108,11 +107,8 @@ def _parent(pid: str) -> int:
         return -1
 
 
-@pytest.mark.blender
-def test_resume_after_kill_matches_uninterrupted(tmp_path):
-    args = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "11", *SMALL]
-    full = tmp_path / "full"
-    run_cli("generate", full, *args, check=0)
+def test_resume_after_kill_matches_uninterrupted(tmp_path, uninterrupted):
+    args, full = INTERRUPTED_ARGS, uninterrupted  # conftest: the run made once, shared with test_kills
     killed = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "shapenetcoco.cli", "generate", str(killed), *args],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -177,14 +173,21 @@ def test_broken_meshes_fail_alone(tmp_path, real_meshes):
     (["--width", "abc"], "--width"),
     (["--no-such-option"], "--no-such-option"),
 ])
-def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle):
+def test_bad_arguments_exit_2_with_one_line(tmp_path, args, needle, monkeypatch, capsys):
+    """The console script's entry point (cli.run, click's own usage errors included), called in
+    this process: no interpreter started per refusal."""
+    from shapenetcoco import cli
+
     empty = tmp_path / "empty"
     empty.mkdir()
     args = [str(empty) if a == "EMPTY" else a for a in args]
-    result = run_cli("generate", tmp_path / "out", *args, "--no-progress")
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], result.stderr
+    monkeypatch.setattr(sys, "argv", ["shapenetcoco", "generate", str(tmp_path / "out"), *args, "--no-progress"])
+    with pytest.raises(SystemExit) as exited:
+        cli.run()
+    stderr = capsys.readouterr().err
+    assert exited.value.code == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], stderr
     assert not (tmp_path / "out" / "manifest.jsonl").exists()
 
 

@@ -15,21 +15,14 @@ import numpy as np
 import pytest
 
 from shapenetcoco.dataset.contract import VIEW_FILES
-from conftest import ROOT, SMALL, instances, run_cli
+from conftest import INTERRUPTED_ARGS as ARGS, ROOT, SMALL, instances, run_cli
 from shapenetcoco.verify import verify
 
-ARGS = ["--limit", "2", "--categories", "cars,chairs", "--views", "2", "--seed", "21", *SMALL]
+# uninterrupted (conftest): ARGS run once, shared with test_generate's resume test
 
 
 def checksums(out: Path) -> dict:
     return {f"{r['synset']}/{r['model_id']}": r["files"] for r in instances(out)}
-
-
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("kills") / "full"
-    run_cli("generate", out, *ARGS, check=0)
-    return out
 
 
 def start(out: Path, args=ARGS) -> subprocess.Popen:
