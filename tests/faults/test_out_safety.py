@@ -110,10 +110,10 @@ def test_merge_checks_every_key_before_copying(tmp_path):
 
 @pytest.mark.blender
 def test_ctrl_c_with_two_workers_stops_at_once_and_resumes(tmp_path):
-    """Slow renders (no denoiser, many samples) on two workers; SIGINT mid-render: the run ends
-    within 5 s, lists only complete instances, records no failure; the same command then
-    finishes with the files of an uninterrupted run."""
-    args = ["--limit", "2", "--categories", "cars", "--views", "2", "--width", "200", "--height", "150",
+    """Slow renders (no denoiser, many samples; one view each, all the interrupt needs) on two
+    workers; SIGINT mid-render: the run ends within 5 s, lists only complete instances, records
+    no failure; the same command then finishes with the files of an uninterrupted run."""
+    args = ["--limit", "2", "--categories", "cars", "--views", "1", "--width", "200", "--height", "150",
             "--samples", "2048", "--denoise", "none", "--seed", "4", "--workers", "2", "--no-progress"]
     out = tmp_path / "out"
     # a shell's background job (`.ci/run &`) passes SIGINT down ignored, and Python then installs
