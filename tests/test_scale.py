@@ -33,6 +33,16 @@ def same_dataset(a: Path, b: Path) -> None:
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
+def test_two_driver_threads_per_worker_make_the_same_dataset(single, tmp_path):
+    """SHAPENETCOCO_THREADS_PER_WORKER=2 (one thread prepares and composites while the other's
+    instance renders; executors.WorkerPool lends the one worker) gives the same files."""
+    out = tmp_path / "two_threads"
+    env = {**os.environ, "SHAPENETCOCO_THREADS_PER_WORKER": "2"}
+    run_cli("generate", out, *ARGS, "--workers", "1", check=0, env=env)
+    same_dataset(out, single)
+    assert len(list((out / ".logs").glob("worker*.log"))) == 1  # both threads shared the one worker
+
+
 def test_shards_merge_into_one_run(single, tmp_path):
     shards = [tmp_path / f"shard{i}" for i in range(3)]
     sizes = []
