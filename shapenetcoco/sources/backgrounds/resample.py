@@ -105,14 +105,21 @@ def _planes(img: np.ndarray) -> np.ndarray:
     return planes
 
 
+def _wrap(c: np.ndarray, w: int) -> np.ndarray:
+    """``np.mod(c, w)``: for columns within one turn of the image (the panoramas' ``[-2, w + 1]``)
+    by an add or a subtract instead of a division."""
+    if c.size and (c.min() < -w or c.max() >= 2 * w):
+        return np.mod(c, w)
+    return np.where(c < 0, c + w, np.where(c >= w, c - w, c))
+
+
 def _sample_block(planes: np.ndarray, w: int, h: int, x: np.ndarray, y: np.ndarray, wrap_x: bool) -> np.ndarray:
     """:func:`sample_clamped` of one block of points from ``(C, H * W)`` planes: ``(C, n)``."""
     x0, y0 = np.floor(x), np.floor(y)
     wx, wy = _weights4(x - x0).T.copy(), _weights4(y - y0).T.copy()
     xi, yi = x0.astype(np.int64), y0.astype(np.int64)
-    if wrap_x:  # x0 lies in [-1, w - 1] for x in [-1/2, w - 1/2): taps in [-2, w + 1], wrapped without a division
-        cols = [np.mod(xi + t, w) if xi.size and (xi.min() + t < -w or xi.max() + t >= 2 * w) else
-                np.where(xi + t < 0, xi + t + w, np.where(xi + t >= w, xi + t - w, xi + t)) for t in range(-1, 3)]
+    if wrap_x:
+        cols = [_wrap(xi + t, w) for t in range(-1, 3)]
     else:
         cols = [np.clip(xi + t, 0, w - 1) for t in range(-1, 3)]
     rows = [np.clip(yi + t, 0, h - 1) * w for t in range(-1, 3)]
