@@ -86,6 +86,25 @@ SETTINGS = {
                                                                  denoise_quality="fast"),
     "crop, blue noise, no light tree, importance map 1024": dict(CROP, sampling_pattern="blue_noise",
                                                                  light_tree=False, environment_map=1024),
+    "crop, no light tree, world turns": dict(CROP, light_tree=False, turn_scene=False),
+    "crop, 14 spp, blue noise, no light tree, world turns": dict(CROP, samples=14, sampling_pattern="blue_noise",
+                                                                 light_tree=False, turn_scene=False),
+    "crop, 12 spp, blue noise, no light tree": dict(CROP, samples=12, sampling_pattern="blue_noise", light_tree=False),
+    "crop, 11 spp, blue noise, no light tree": dict(CROP, samples=11, sampling_pattern="blue_noise", light_tree=False),
+    "crop, 10 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=10, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=1024),
+    "crop, 11 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=11, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=1024),
+    "crop, 12 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=12, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=1024),
+    "crop, 10 spp, blue noise, no light tree, importance map 2048": dict(CROP, samples=10, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=2048),
+    "crop, 8 spp, blue noise, no light tree, importance map 2048": dict(CROP, samples=8, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=2048),
+    "crop, 12 spp, blue noise, no light tree, importance map 768": dict(CROP, samples=12, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=768),
+    "crop, 11 spp, blue noise, no light tree, importance map 768": dict(CROP, samples=11, sampling_pattern="blue_noise",
+        light_tree=False, environment_map=768),
 }
 QUALITY_KEYS = ("samples", "denoise", "denoise_quality", "denoise_passes", "max_bounces", "adaptive_threshold",
                 "crop", "sampling_pattern", "light_tree", "environment_map")
@@ -168,6 +187,9 @@ def main() -> None:
     ap.add_argument("--only", help="setting names separated by ';' (default: all)")
     ap.add_argument("--work", type=Path, help="keep renders here (the reference is reused when it exists)")
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--vary-seed", action="store_true",
+                    help="each repeat renders with another seed: PSNR is the mean over repeats, with its "
+                         "standard error and the paired difference from the first setting named")
     args = ap.parse_args()
     SETTINGS.update(quality_levels(args.variant))
     names = [n.strip() for n in args.only.split(";")] if args.only else list(SETTINGS)
@@ -192,6 +214,7 @@ def main() -> None:
     worker = WorkerProcess(work / "timed.log", threads=1)
     seconds: dict[str, list[float]] = {n: [] for n in names}
     scores: dict[str, tuple] = {}
+    replicates: dict[str, list[tuple]] = {n: [] for n in names}
     cpu: dict[str, list[float]] = {n: [] for n in names}
     order = random.Random(0)
     for rep in range(args.repeats):
@@ -201,6 +224,8 @@ def main() -> None:
             for name in order.sample(names, len(names)):
                 run = json.loads(json.dumps(job))
                 run["render"].update(SETTINGS[name], peel=False)
+                if args.vary_seed:
+                    run["render"]["seed"] = (run["render"]["seed"] + 7919 * rep) % 2**32
                 run["raw_dir"] = str(work / f"test_{n}_{digest(SETTINGS[name])}")
                 path = work / f"test_{n}.json"
                 path.write_text(json.dumps(run))
@@ -208,10 +233,11 @@ def main() -> None:
                 seconds[name] += timings["per_view"]["rgb"]
                 cpu[name] += timings["per_view_cpu"]["rgb"]
         for name in names:
-            if rep == 0:
+            if rep == 0 or args.vary_seed:
                 test = [img for n, (job, meta, bgs) in enumerate(jobs)
                         for img in images(job, meta, bgs, work / f"test_{n}_{digest(SETTINGS[name])}")]
-                scores[name] = quality(test, [img for r in reference for img in r])
+                replicates[name].append(quality(test, [img for r in reference for img in r]))
+                scores[name] = replicates[name][-1]
             print(f"[{rep + 1}/{args.repeats}] {name:40s} {statistics.median(cpu[name]):.3f} CPU s/view "
                   f"({statistics.median(seconds[name]):.3f} wall)  PSNR {scores[name][0]:.2f} dB  "
                   f"MAE {scores[name][1]:.3f}", flush=True)
@@ -223,12 +249,28 @@ def main() -> None:
           f"reference {args.reference_samples} samples, no denoising; object pixels {scores[names[0]][2]}; "
           f"RGB CPU seconds per view (one Cycles thread pinned to core {core}; wall beside): median of "
           f"{views} views x {args.repeats} repeats")
-    print("| setting | RGB CPU s/view | wall s/view | vs before (CPU) | PSNR (dB) | MAE (8-bit) |")
-    print("|---|---|---|---|---|---|")
+    seeded = args.vary_seed and args.repeats > 1
+    if seeded:
+        print(f"PSNR: mean of {args.repeats} seeds +- its standard error; the paired difference from {names[0]!r}")
+        print("| setting | RGB CPU s/view | wall s/view | vs before (CPU) | PSNR (dB) | vs first (dB) | MAE (8-bit) |")
+        print("|---|---|---|---|---|---|---|")
+    else:
+        print("| setting | RGB CPU s/view | wall s/view | vs before (CPU) | PSNR (dB) | MAE (8-bit) |")
+        print("|---|---|---|---|---|---|")
     rows = {}
     for name in names:
         c, s = statistics.median(cpu[name]), statistics.median(seconds[name])
         ratio = f"{before / c:.2f}x" if before else ""
+        if seeded:
+            psnrs = [r[0] for r in replicates[name]]
+            diffs = [a - b[0] for a, b in zip(psnrs, replicates[names[0]])]
+            psnr, se = statistics.mean(psnrs), statistics.stdev(psnrs) / len(psnrs) ** 0.5
+            d, dse = statistics.mean(diffs), (statistics.stdev(diffs) / len(diffs) ** 0.5 if name != names[0] else 0.0)
+            mae = statistics.mean(r[1] for r in replicates[name])
+            rows[name] = {"settings": SETTINGS[name], "cpu_seconds_per_view": c, "seconds_per_view": s,
+                          "psnr_db": psnr, "psnr_se": se, "psnr_seeds": psnrs, "mae": mae}
+            print(f"| {name} | {c:.3f} | {s:.3f} | {ratio} | {psnr:.2f} +- {se:.2f} | {d:+.2f} +- {dse:.2f} | {mae:.3f} |")
+            continue
         psnr, mae, _ = scores[name]
         rows[name] = {"settings": SETTINGS[name], "cpu_seconds_per_view": c, "seconds_per_view": s,
                       "psnr_db": psnr, "mae": mae}

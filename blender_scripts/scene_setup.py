@@ -13,6 +13,7 @@ import numpy as np
 from mathutils import Matrix
 
 MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
+TURN_SCENE_MAX_TRIANGLES = 250_000  # moving this many costs Cycles about a 1024-wide importance map's rebuild
 DENOISE_PASSES = {"albedo_normal": "RGB_ALBEDO_NORMAL", "albedo": "RGB_ALBEDO", "none": "RGB"}  # OIDN guides
 
 
@@ -283,10 +284,11 @@ def change(owner, name: str, value) -> None:
         setattr(owner, name, value)
 
 
-def set_environment(handle: dict, environment: dict | None) -> None:
+def set_environment(handle: dict, environment: dict | None, turned: bool = False) -> None:
     """Light with an equirectangular panorama (``{"path", "rotation", "strength"}``, one of
     the ``panoramas`` the world was set up with), or with the constant world colour when
-    ``environment`` is None."""
+    ``environment`` is None. ``turned``: the scene is drawn in the panorama's frame
+    (:func:`place_view`), so the world looks the panorama up without a rotation."""
     world = handle["world"]
     links = world.node_tree.links
     background = handle["background"]
@@ -301,22 +303,54 @@ def set_environment(handle: dict, environment: dict | None) -> None:
     path = environment["path"]
     if path not in handle["chain"]:
         raise RuntimeError(f"environment {path} is not among the panoramas the world was set up with")
-    # the automatic importance map of a 1024x512 panorama costs ~2.6 s per view on 2 cores
-    # (Cycles builds it again before every render, even when only the camera moved); 512 costs
-    # ~0.02 s and still resolves the sun. Values are set only when they change: setting one,
-    # even to its value, updates the world shader.
+    # Cycles builds the importance map again before a render whenever the world shader changed
+    # (1024x512: ~0.12 s on one core; 512: ~0.03 s); moving the camera, lights or mesh does not.
+    # Values are set only when they change: setting one, even to its value, updates the shader.
     change(world.cycles, "sampling_method", "MANUAL")
     change(world.cycles, "sample_map_resolution", handle["map_resolution"])
     chosen = handle["chain"].index(path)
     for i, name in enumerate(handle["chain"]):
         if name in handle["factors"]:
             change(handle["factors"][name], "default_value", 1.0 if i == chosen else 0.0)
-    for dot, row in zip(handle["rows"], environment["rotation"]):
-        if [float(x) for x in dot.inputs[1].default_value] != [float(x) for x in row]:
-            dot.inputs[1].default_value = [float(x) for x in row]
-    change(background.inputs["Strength"], "default_value", float(environment["strength"]))
+    rotation = np.eye(3) if turned else environment["rotation"]
+    for dot, row in zip(handle["rows"], rotation):
+        value = np.asarray(row, np.float32)  # the socket's precision: equal values compare equal
+        if not np.array_equal(np.asarray(dot.inputs[1].default_value, np.float32), value):
+            dot.inputs[1].default_value = value.tolist()
+    change(background.inputs["Strength"], "default_value", float(np.float32(environment["strength"])))
     if handle["linked"] is None:
         handle["linked"] = links.new(handle["output"], background.inputs["Color"])
+
+
+def turns_scene(objects) -> bool:
+    """Whether a view lit by a panorama turns the scene into the panorama's frame
+    (:func:`place_view`) rather than the world's look-up: moving a mesh costs Cycles about
+    0.34 us per triangle (its BVH), against the importance map's rebuild after the world shader changed."""
+    return sum(len(obj.data.polygons) for obj in objects) <= TURN_SCENE_MAX_TRIANGLES
+
+
+def place_view(scene, cam, objects, lights: list, world: dict, view: dict, width: int, height: int,
+               turned: bool) -> list:
+    """Camera, lights and environment of one shaded view; returns the light objects.
+
+    A panorama lights the view with direction ``R @ d`` for a world direction ``d`` (``R``:
+    ``environment["rotation"]``). With ``turned`` the mesh, camera and lights are drawn
+    rotated by ``R`` and the world looks ``d`` up unrotated: the same image, and the world
+    shader changes only with the panorama, so Cycles keeps its importance map across the
+    views that share one. Without it (or with no panorama) the scene stays in world
+    coordinates and the world's look-up turns."""
+    environment = view.get("environment")
+    frame = np.eye(4)
+    if turned and environment is not None:
+        frame[:3, :3] = np.asarray(environment["rotation"], dtype=np.float64)
+    place_camera(cam, view, width, height, frame)
+    lights = place_lights(scene, view["lights"], lights, frame)
+    matrix = Matrix(frame.tolist())
+    for obj in objects:
+        if obj.matrix_world != matrix:
+            obj.matrix_world = matrix
+    set_environment(world, environment, turned=turned and environment is not None)
+    return lights
 
 
 def make_camera(scene, settings: dict):
@@ -332,8 +366,9 @@ def make_camera(scene, settings: dict):
     return cam
 
 
-def place_camera(cam, view: dict, width: int, height: int) -> None:
-    """Exact pinhole: pixel (u, v) of OpenCV (centre at integers) is Blender's [u, u+1]."""
+def place_camera(cam, view: dict, width: int, height: int, frame: np.ndarray | None = None) -> None:
+    """Exact pinhole: pixel (u, v) of OpenCV (centre at integers) is Blender's [u, u+1].
+    ``frame``: a ``(4, 4)`` rotation the whole scene is drawn in (:func:`place_view`)."""
     K = np.asarray(view["K"], dtype=np.float64)
     fx, cx, cy = K[0, 0], K[0, 2], K[1, 2]
     data = cam.data
@@ -342,11 +377,14 @@ def place_camera(cam, view: dict, width: int, height: int) -> None:
     data.shift_y = ((cy + 0.5) - height / 2.0) / width
     camera_to_world = np.linalg.inv(np.asarray(view["world_to_camera"], dtype=np.float64))
     blender = camera_to_world @ np.diag([1.0, -1.0, -1.0, 1.0])
+    if frame is not None:
+        blender = frame @ blender
     cam.matrix_world = Matrix(blender.tolist())  # rows; a nested list would be read as columns
 
 
-def place_lights(scene, lights: list, existing: list) -> list:
-    """Lights given in world coordinates by the job (decided per view in Python)."""
+def place_lights(scene, lights: list, existing: list, frame: np.ndarray | None = None) -> list:
+    """Lights given in world coordinates by the job (decided per view in Python), drawn
+    in ``frame`` (a ``(4, 4)`` rotation, :func:`place_view`) when given."""
     while len(existing) < len(lights):
         data = bpy.data.lights.new(f"light{len(existing)}", type="AREA")
         obj = bpy.data.objects.new(data.name, data)
@@ -357,7 +395,8 @@ def place_lights(scene, lights: list, existing: list) -> list:
         obj.data.energy = float(spec["energy"])
         obj.data.size = float(spec["size"])
         obj.data.color = spec["color"]
-        obj.matrix_world = Matrix(np.asarray(spec["matrix_world"], dtype=np.float64).tolist())
+        matrix = np.asarray(spec["matrix_world"], dtype=np.float64)
+        obj.matrix_world = Matrix((matrix if frame is None else frame @ matrix).tolist())
     for obj in existing[len(lights):]:
         obj.hide_render = True
     return existing

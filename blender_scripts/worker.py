@@ -88,6 +88,7 @@ PINNED_CORES = claim_cores()
 import bpy  # noqa: E402
 
 import numpy as np  # noqa: E402
+from mathutils import Matrix  # noqa: E402
 
 from shapenetcoco.dataset.exr import read_channels, write_channels, write_grey_rgb  # noqa: E402
 from shapenetcoco.pipeline.job import (  # noqa: E402,F401
@@ -106,9 +107,11 @@ from scene_setup import (  # noqa: E402
     import_mesh,
     setup_world,
     set_environment,
+    change,
     make_camera,
     place_camera,
-    place_lights,
+    place_view,
+    turns_scene,
     mesh_vertices,
     object_box,
     set_border,
@@ -279,12 +282,14 @@ def run_job(job: dict) -> dict:
         margin = int(settings["crop_margin"])
         rgb_seconds: dict[int, float] = {}
         rgb_cpu: dict[int, float] = {}
+        turned = bool(settings["turn_scene"]) and turns_scene(objects)
+        samples = {False: int(settings["samples"]), True: int(settings["environment_samples"] or settings["samples"])}
         # views that share a panorama in a row: Cycles keeps the panorama it last used loaded
+        # and, with the scene turned, its importance map
         for view in sorted(views, key=lambda v: (v.get("environment") or {}).get("path", "")):
             cpu = time.process_time()
-            place_camera(cam, view, width, height)
-            lights = place_lights(scene, view["lights"], lights)
-            set_environment(world, view.get("environment"))
+            lights = place_view(scene, cam, objects, lights, world, view, width, height, turned)
+            change(scene.cycles, "samples", samples[view.get("environment") is not None])
             path = os.path.join(raw, raw_name(RAW_RGB, view["index"]))
             if crop:
                 box = object_box(vertices, view, width, height, margin)
@@ -298,6 +303,8 @@ def run_job(job: dict) -> dict:
         per_view_cpu["rgb"] = [rgb_cpu[view["index"]] for view in views]
         for obj in lights:
             obj.hide_render = True
+        for obj in objects:  # the peel renders in world coordinates
+            obj.matrix_world = Matrix.Identity(4)
         set_environment(world, None)  # the peel renders see no light
         scene.render.engine = "CYCLES"
     originals = [[slot.material for slot in obj.material_slots] for obj in objects]

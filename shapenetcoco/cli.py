@@ -117,7 +117,7 @@ def main() -> None:
 @click.option("--focal", type=float, help="Focal length in pixels (fx = fy).")
 @click.option("--cx", type=float, help="Principal point x in pixels (OpenCV, pixel centres at integers).")
 @click.option("--cy", type=float, help="Principal point y in pixels.")
-@click.option("--samples", type=int, help="Cycles samples of the RGB render.")
+@click.option("--samples", type=int, help="Cycles samples of the RGB render (every view, the panorama-lit ones too).")
 @click.option("--denoise", type=click.Choice(DENOISERS), help="OpenImageDenoise prefilter.")
 @click.option("--quality", type=click.Choice(list(QUALITY)), default=GENERATE["quality"], show_default=True,
               help=QUALITY_HELP)

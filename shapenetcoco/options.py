@@ -248,6 +248,8 @@ def render_settings(variant: str, *, views=None, width=None, height=None, focal=
             if not (lo <= value <= hi):
                 raise ArgError(arg, f"must be between {lo} and {hi}, got {value}")
             config[key] = value
+    if samples is not None:  # every view, the panorama-lit ones too
+        config["environment_samples"] = 0
     if denoise is not None:
         config["denoise"] = denoise
     for arg, text, key in (("--distance", distance, "distance"), ("--elevation", elevation, "elevation"),

@@ -88,6 +88,46 @@ def test_rotating_the_panorama_moves_the_lit_side(tmp_path):
     assert mid > 1.15 * max(left, right) and abs(left - right) < 0.1 * mid, thirds  # lit from the front
 
 
+def rot_x(deg: float) -> list:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]
+
+
+@pytest.mark.blender
+def test_the_turned_scene_renders_the_turned_worlds_image(tmp_path):
+    """A view a panorama lights draws mesh, camera and lights in the panorama's frame
+    (``render.turn_scene``, the default) instead of turning the world's look-up: the same
+    image. The difference between the two ways stays within the difference between two
+    seeds of one way (Monte Carlo noise), and so does their mean brightness."""
+    tilt = (np.asarray(rot_x(35.0)) @ np.asarray(rot_y(-60.0))).tolist()
+    rotations = [rot_y(30.0), tilt]
+    images = {}
+    for name, turn, seed in (("turned", True, 0), ("world", False, 0), ("world, other seed", False, 1)):
+        folder = tmp_path / name.replace(", ", "_").replace(" ", "_")
+        folder.mkdir()
+        job = sphere_job(folder, rotations)
+        job["render"].update(samples=64, seed=seed, turn_scene=turn)
+        job["views"][1]["lights"] = [{"matrix_world": [[1.0, 0.0, 0.0, 1.5], [0.0, 1.0, 0.0, 1.0],
+                                                       [0.0, 0.0, 1.0, 2.0], [0.0, 0.0, 0.0, 1.0]],
+                                      "energy": 20.0, "size": 0.5}]
+        check_job(job)
+        render_job(job, folder)
+        images[name] = [composite.read_raw(folder / "raw" / raw_name(RAW_RGB, v)) for v in range(2)]
+    for view in range(2):
+        turned, world, other = (images[k][view] for k in ("turned", "world", "world, other seed"))
+        mask = (world["A"] > 0.99) & (turned["A"] > 0.99)
+        assert mask.sum() > 0.9 * (world["A"] > 0.99).sum()
+
+        def lum(rgb):
+            return ((rgb["R"] + rgb["G"] + rgb["B"]) / 3)[mask]
+        noise = float(np.abs(lum(world) - lum(other)).mean())
+        between = float(np.abs(lum(world) - lum(turned)).mean())
+        assert noise > 0 and between < 1.3 * noise, (view, between, noise)
+        spread = abs(lum(other).mean() / lum(world).mean() - 1)  # the seeds' own disagreement
+        assert abs(lum(turned).mean() / lum(world).mean() - 1) < max(0.01, 2 * spread), view
+        assert np.abs(turned["A"] - world["A"]).max() < 0.2, view  # the same silhouette
+
+
 def test_environment_is_checked(tmp_path):
     job = sphere_job(tmp_path, [rot_y(0.0)])
     bad = json.loads(json.dumps(job))
@@ -98,6 +138,12 @@ def test_environment_is_checked(tmp_path):
     bad["views"][0]["environment"]["path"] = str(tmp_path / "missing.exr")
     with pytest.raises(JobError, match="environment.path"):
         check_job(bad)
+    for key, value, message in (("environment_samples", -1, "outside"), ("environment_samples", 2.5, "integer"),
+                                ("turn_scene", "yes", "true or false")):
+        bad = json.loads(json.dumps(job))
+        bad["render"][key] = value
+        with pytest.raises(JobError, match=f"render.{key}: .*{message}"):
+            check_job(bad)
 
 
 @pytest.mark.blender

@@ -51,6 +51,12 @@ job with it before the worker reads it).
     optional, default "tabulated_sobol"): Cycles' sampling pattern.
     ``environment_map`` (int, 16..8192, optional, default 512): width of the importance
     map of a panorama that lights the object (``views[].environment``).
+    ``environment_samples`` (int, 0..65536, optional, default 0): Cycles samples of a
+    view a panorama lights (0: ``samples``).
+    ``turn_scene`` (bool, optional, default true): a view a panorama lights draws the
+    mesh, camera and lights in the panorama's frame, so that the world and its importance
+    map stay the same across the views sharing a panorama (meshes of up to 250,000
+    triangles; false: the world's look-up turns instead, as before the option).
     ``crop`` (bool, optional, default false): render (and denoise) only the pixels of
     the box the mesh's projected vertices span, grown by ``crop_margin`` (int pixels,
     0..4096, optional, default 8) for the shaded render and by 1 for the peel renders;
@@ -153,6 +159,8 @@ DEFAULTS = {
     "render.light_tree": True,
     "render.sampling_pattern": "tabulated_sobol",
     "render.environment_map": 512,
+    "render.environment_samples": 0,
+    "render.turn_scene": True,
     "render.crop": False,
     "render.crop_margin": 8,
     "render.engine": "cycles",
@@ -308,7 +316,7 @@ def check_job(job) -> None:
         raise JobError(f"render.engine: {render.get('engine')!r} is not cycles or eevee")
     if _optional(render, "denoise") not in DENOISERS:
         raise JobError(f"render.denoise: {render.get('denoise')!r} is not fast, accurate or none")
-    for key in ("rgb", "peel", "crop", "light_tree"):
+    for key in ("rgb", "peel", "crop", "light_tree", "turn_scene"):
         if not isinstance(_optional(render, key), bool):
             raise JobError(f"render.{key}: expected true or false, got {render.get(key)!r}")
     for key, choices in (("peel_mode", PEEL_MODES), ("peel_colour", PEEL_COLOURS),
@@ -320,6 +328,7 @@ def check_job(job) -> None:
         raise JobError(f"render.peel_colour: shaded needs peel_mode portal, not {render.get('peel_mode')!r}")
     _number("render.crop_margin", _optional(render, "crop_margin"), 0, 4096, integer=True)
     _number("render.environment_map", _optional(render, "environment_map"), 16, 8192, integer=True)
+    _number("render.environment_samples", _optional(render, "environment_samples"), 0, 65536, integer=True)
     _number("render.adaptive_threshold", _optional(render, "adaptive_threshold"), 0, 1)
     _number("render.adaptive_min_samples", _optional(render, "adaptive_min_samples"), 0, 65536, integer=True)
     near = _number("render.clip_start", _get(render, "clip_start", "render."), 1e-12)

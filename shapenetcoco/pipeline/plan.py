@@ -85,6 +85,7 @@ def render_section(settings: RenderSettings, key: str, distances: list[float], d
             "adaptive_threshold": float(settings.adaptive_threshold), "crop": bool(settings.crop),
             "sampling_pattern": settings.sampling_pattern, "light_tree": bool(settings.light_tree),
             "environment_map": int(settings.environment_map),
+            "environment_samples": int(settings.environment_samples),
             "layers": int(settings.layers), "seed": render_seed, "rgb": True,
             "engine": settings.engine, "device": device,
             # every surface point lies within half a diagonal of the box centre

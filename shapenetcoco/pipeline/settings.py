@@ -26,16 +26,18 @@ LIGHTING = ("auto", "camera", "environment")  # --lighting; environment needs pa
 # --quality: render-quality keys put over the variant's preset ("default": the preset as it is);
 # PSNR on the object's pixels against a 1024-sample render: benchmarks/README.md, "RGB quality"
 QUALITY: dict[str, dict[str, Any]] = {
-    "draft": {"samples": 8, "sampling_pattern": "tabulated_sobol"},  # blue noise loses at 8 samples
+    "draft": {"samples": 8, "environment_samples": 0, "sampling_pattern": "tabulated_sobol"},  # blue noise loses at 8
     "default": {},
-    "high": {"samples": 32, "denoise": "accurate", "environment_map": 1024, "sampling_pattern": "blue_noise"},
+    "high": {"samples": 32, "environment_samples": 0, "denoise": "accurate", "environment_map": 1024,
+             "sampling_pattern": "blue_noise"},
 }
 QUALITY_HELP = ("RGB render quality over the preset: draft 8 samples; default the preset (coco 14 samples with "
-                "blue-noise sampling, plain 16); high 32 samples, the accurate denoiser prefilter, blue-noise sampling, "
-                "a finer panorama importance map. PSNR of the object's pixels against 1024 samples, 640x480: coco "
-                "draft 33.0 dB, high 37.4 dB; plain 33.0, 37.2, 41.4 dB; coco default 33.4 dB against 512 samples, "
-                "0.1 dB below the 16 samples it replaced. RGB time about 0.65x and 3x the default's "
-                "(benchmarks/README.md). --samples and --denoise go over it.")
+                "blue-noise sampling, 12 where the panorama lights the view; plain 16); high 32 samples, the "
+                "accurate denoiser prefilter, blue-noise sampling, a finer panorama importance map. PSNR of the "
+                "object's pixels against 1024 samples, 640x480: coco draft 33.0 dB, high 37.4 dB; plain 33.0, 37.2, "
+                "41.4 dB; coco default 33.4 dB against 512 samples, 0.13 dB below the 16 samples it replaced. "
+                "RGB time about 0.65x and 3x the default's (benchmarks/README.md). --samples and --denoise go "
+                "over it.")
 
 
 @dataclass(frozen=True)
@@ -69,6 +71,7 @@ class RenderSettings:
     sampling_pattern: str = DEFAULTS["render.sampling_pattern"]  # Cycles sampling pattern: tabulated_sobol | blue_noise
     light_tree: bool = DEFAULTS["render.light_tree"]  # Cycles light tree (one panorama alone gains nothing from it)
     environment_map: int = DEFAULTS["render.environment_map"]  # importance map width of a panorama that lights the object
+    environment_samples: int = DEFAULTS["render.environment_samples"]  # samples of a view the panorama lights (0: samples)
     quality: str = GENERATE["quality"]  # --quality level applied over the preset (QUALITY)
     background: dict = field(default_factory=lambda: {"kind": "white"})  # the source, described
     seed: int = GENERATE["seed"]  # seed of every random choice
