@@ -3,6 +3,7 @@
     python benchmarks/rgb_quality.py                        # coco, 3 instances x 4 views, 640x480
     python benchmarks/rgb_quality.py --only "before;quality default" --repeats 5
     python benchmarks/rgb_quality.py --variant plain --work /tmp/rgbq   # keep (and reuse) the reference
+    python benchmarks/rgb_quality.py --repeats 3 --vary-seed      # PSNR over 3 seeds, +- its standard error
 
 The same views (the same jobs: cameras, the panorama that lights the object or the
 preset's lights, backgrounds) are rendered with every setting of ``SETTINGS`` and once
@@ -16,6 +17,11 @@ seconds. Timed renders run in one worker with one Cycles thread, pinned to one c
 per-core rate; CPU seconds stay steady on a shared machine), every setting rendering one
 instance before the next instance, in a shuffled order; the reference renders first, on
 every core.
+
+With ``--vary-seed`` each repeat renders with another seed and the PSNR is the mean over
+repeats, with its standard error and the difference from the first setting named, paired
+by seed. Rows named "world turns" render a panorama-lit view as before ``render.turn_scene``
+(the world's look-up turned rather than the scene).
 
 ``before`` is the presets' RGB before the speed work (``common.BEFORE``); ``default``,
 ``draft`` and ``high`` are the ``--quality`` levels of ``generate``

@@ -300,6 +300,24 @@ def test_the_cards_command_makes_the_same_dataset(procedural_dataset, procedural
     assert (again / "contact_sheet.png").read_bytes() == (procedural_dataset / "contact_sheet.png").read_bytes()
 
 
+@pytest.mark.parametrize("variant,given", [("coco", {}), ("coco", {"samples": 4}), ("coco", {"quality": "draft"}),
+                                           ("coco", {"quality": "high"}), ("plain", {})])
+def test_the_cards_command_gives_the_same_samples(variant, given):
+    """The card's command gives ``--samples`` only where it keeps the config: the coco preset's
+    panorama-lit views render 12 samples, which ``--samples 14`` would raise to 14."""
+    import shlex
+
+    from shapenetcoco import options
+
+    config = options.render_settings(variant, **given).record()
+    words = shlex.split(card.command({"config": config, "variant": variant}, []))
+    value = {w: words[i + 1] for i, w in enumerate(words[:-1]) if w.startswith("--")}
+    again = options.render_settings(value["--variant"], quality=value["--quality"],
+                                    samples=int(value["--samples"]) if "--samples" in value else None)
+    assert (again.samples, again.environment_samples) == (config["samples"], config["environment_samples"])
+    assert ("--samples" in value) == (config["environment_samples"] == 0)
+
+
 def test_shard_sizes_and_keys():
     assert parse_shard_size("500MB").bytes == 500 * 10 ** 6 and parse_shard_size("2gb").bytes == 2 * 10 ** 9
     assert parse_shard_size("1000").samples == 1000

@@ -128,6 +128,25 @@ def test_the_turned_scene_renders_the_turned_worlds_image(tmp_path):
         assert np.abs(turned["A"] - world["A"]).max() < 0.2, view  # the same silhouette
 
 
+@pytest.mark.blender
+def test_environment_samples_render_the_panorama_lit_views(tmp_path):
+    """``render.environment_samples`` is the sample count of a view a panorama lights:
+    samples 1 with environment_samples 16 renders the same bytes as samples 16; the other
+    way round it differs."""
+    pixels = {}
+    for name, samples, environment in (("16", 16, 0), ("1 + 16", 1, 16), ("16 + 1", 16, 1)):
+        folder = tmp_path / name.replace(" + ", "_")
+        folder.mkdir()
+        job = sphere_job(folder, [rot_y(40.0)])
+        job["render"].update(samples=samples, environment_samples=environment)
+        check_job(job)
+        render_job(job, folder)
+        rgb = composite.read_raw(folder / "raw" / raw_name(RAW_RGB, 0))
+        pixels[name] = np.stack([rgb[c] for c in "RGBA"])
+    assert np.array_equal(pixels["1 + 16"], pixels["16"])
+    assert not np.array_equal(pixels["16 + 1"], pixels["16"])
+
+
 def test_environment_is_checked(tmp_path):
     job = sphere_job(tmp_path, [rot_y(0.0)])
     bad = json.loads(json.dumps(job))

@@ -157,6 +157,14 @@ def _pair(value) -> str:
     return f"{value:g}"
 
 
+def samples_text(cfg: dict) -> str:
+    """"14 samples", or "14 samples (12 where the panorama lights the view)"."""
+    text = f"{cfg.get('samples')} samples"
+    if cfg.get("environment_samples"):
+        text += f" ({cfg['environment_samples']} where the panorama lights the view)"
+    return text
+
+
 def command(meta: dict, records: list[dict]) -> str:
     """An equivalent ``shapenetcoco generate`` command, paths as placeholders."""
     cfg = meta.get("config") or {}
@@ -182,7 +190,9 @@ def command(meta: dict, records: list[dict]) -> str:
         parts.append(f"--focal {cfg['fx']!r}")
     if cfg.get("cx") is not None:
         parts += [f"--cx {cfg['cx']!r}", f"--cy {cfg['cy']!r}"]
-    parts += [f"--samples {cfg.get('samples')}", f"--denoise {cfg.get('denoise')}"]
+    if not cfg.get("environment_samples"):  # --samples sets every view's, the preset's panorama-lit ones too
+        parts.append(f"--samples {cfg.get('samples')}")
+    parts.append(f"--denoise {cfg.get('denoise')}")
     for option in ("distance", "elevation", "azimuth"):
         if cfg.get(option) is not None:
             parts.append(f"--{option} {_pair(cfg[option])}")
@@ -421,7 +431,7 @@ def render(meta: dict, records: list[dict], *, layout: str = "out", coverage_val
     completion = meta.get("completion") or {}
     lines += ["## How it was made", "", "An equivalent command (paths as placeholders; dataset.json holds every "
               "setting):", "", "```bash", command(meta, records), "```", "",
-              f"Seed {meta.get('seed')}, variant {meta.get('variant')}, {cfg.get('samples')} samples per pixel. "
+              f"Seed {meta.get('seed')}, variant {meta.get('variant')}, {samples_text(cfg)} per pixel. "
               f"Completion: {completion.get('state', 'unknown')} ({completion.get('made', '?')} of "
               f"{completion.get('planned', '?')} planned instances made).", "",
               "| package | version |", "|---|---|",
