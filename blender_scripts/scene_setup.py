@@ -323,9 +323,10 @@ def set_environment(handle: dict, environment: dict | None, turned: bool = False
 
 
 def turns_scene(objects) -> bool:
-    """Whether a view lit by a panorama turns the scene into the panorama's frame
+    """Whether a view lit by the panorama alone turns the scene into the panorama's frame
     (:func:`place_view`) rather than the world's look-up: moving a mesh costs Cycles about
-    0.34 us per triangle (its BVH), against the importance map's rebuild after the world shader changed."""
+    0.34 us per triangle (it rebuilds the BVH, as it does when a light moves), against the
+    importance map's rebuild after the world shader changed (which keeps the BVH)."""
     return sum(len(obj.data.polygons) for obj in objects) <= TURN_SCENE_MAX_TRIANGLES
 
 

@@ -282,12 +282,14 @@ def run_job(job: dict) -> dict:
         margin = int(settings["crop_margin"])
         rgb_seconds: dict[int, float] = {}
         rgb_cpu: dict[int, float] = {}
-        turned = bool(settings["turn_scene"]) and turns_scene(objects)
+        small = turns_scene(objects)
         samples = {False: int(settings["samples"]), True: int(settings["environment_samples"] or settings["samples"])}
         # views that share a panorama in a row: Cycles keeps the panorama it last used loaded
         # and, with the scene turned, its importance map
         for view in sorted(views, key=lambda v: (v.get("environment") or {}).get("path", "")):
             cpu = time.process_time()
+            # moving lights rebuild the BVH as a moved mesh does: then turning costs nothing more
+            turned = bool(settings["turn_scene"]) and (small or bool(view["lights"]))
             lights = place_view(scene, cam, objects, lights, world, view, width, height, turned)
             change(scene.cycles, "samples", samples[view.get("environment") is not None])
             path = os.path.join(raw, raw_name(RAW_RGB, view["index"]))

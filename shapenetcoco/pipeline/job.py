@@ -55,8 +55,9 @@ job with it before the worker reads it).
     view a panorama lights (0: ``samples``).
     ``turn_scene`` (bool, optional, default true): a view a panorama lights draws the
     mesh, camera and lights in the panorama's frame, so that the world and its importance
-    map stay the same across the views sharing a panorama (meshes of up to 250,000
-    triangles; false: the world's look-up turns instead, as before the option).
+    map stay the same across the views sharing a panorama (a view without lights: meshes
+    of up to 250,000 triangles; false: the world's look-up turns instead, as before the
+    option).
     ``crop`` (bool, optional, default false): render (and denoise) only the pixels of
     the box the mesh's projected vertices span, grown by ``crop_margin`` (int pixels,
     0..4096, optional, default 8) for the shaded render and by 1 for the peel renders;
