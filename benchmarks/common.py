@@ -2,7 +2,8 @@
 
 ``BEFORE`` is what every coco / plain job asked for before the speed work (the presets'
 16 samples, OpenImageDenoise with its fast prefilter at high quality and both guides, the
-whole image rendered, the two-render peel); a benchmark applies it to a job to time
+whole image rendered, the two-render peel, every view at ``samples``, the world's look-up
+turned); a benchmark applies it to a job to time
 "before" against "now" in the same run.
 """
 
@@ -25,7 +26,8 @@ from shapenetcoco.sources.items import MeshItem  # noqa: E402
 
 BEFORE = {"samples": 16, "denoise": "fast", "denoise_quality": "high", "denoise_passes": "albedo_normal",
           "max_bounces": 3, "adaptive_threshold": 0.0, "light_tree": True, "crop": False,
-          "sampling_pattern": "tabulated_sobol", "environment_map": 512, "peel_mode": "two_pass"}
+          "sampling_pattern": "tabulated_sobol", "environment_map": 512, "peel_mode": "two_pass",
+          "environment_samples": 0, "turn_scene": False}  # the last two: unknown to older workers, which ignore them
 # the worker's value of a render key the job leaves out
 WORKER_DEFAULTS = {k[len("render."):]: v for k, v in job_defaults.items() if k.startswith("render.")}
 CATEGORIES = ("cars", "chairs", "airplanes")

@@ -51,7 +51,7 @@ from shapenetcoco import options  # noqa: E402
 from shapenetcoco.pipeline.settings import QUALITY  # noqa: E402
 
 B = common.BEFORE
-CROP = dict(B, crop=True)
+CROP = dict(B, crop=True, turn_scene=True)  # the rows below draw panorama-lit views in the panorama's frame
 # name -> job["render"] keys; every setting is complete (the preset's values do not leak in)
 SETTINGS = {
     "before": dict(B),
@@ -97,23 +97,13 @@ SETTINGS = {
                                                                  light_tree=False, turn_scene=False),
     "crop, 12 spp, blue noise, no light tree": dict(CROP, samples=12, sampling_pattern="blue_noise", light_tree=False),
     "crop, 11 spp, blue noise, no light tree": dict(CROP, samples=11, sampling_pattern="blue_noise", light_tree=False),
-    "crop, 10 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=10, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=1024),
-    "crop, 11 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=11, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=1024),
-    "crop, 12 spp, blue noise, no light tree, importance map 1024": dict(CROP, samples=12, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=1024),
-    "crop, 10 spp, blue noise, no light tree, importance map 2048": dict(CROP, samples=10, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=2048),
-    "crop, 8 spp, blue noise, no light tree, importance map 2048": dict(CROP, samples=8, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=2048),
-    "crop, 12 spp, blue noise, no light tree, importance map 768": dict(CROP, samples=12, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=768),
-    "crop, 11 spp, blue noise, no light tree, importance map 768": dict(CROP, samples=11, sampling_pattern="blue_noise",
-        light_tree=False, environment_map=768),
 }
+SETTINGS.update({  # fewer samples with a finer panorama importance map
+    f"crop, {n} spp, blue noise, no light tree, importance map {m}": dict(
+        CROP, samples=n, sampling_pattern="blue_noise", light_tree=False, environment_map=m)
+    for n, m in ((10, 1024), (11, 1024), (12, 1024), (10, 2048), (8, 2048), (12, 768), (11, 768))})
 QUALITY_KEYS = ("samples", "denoise", "denoise_quality", "denoise_passes", "max_bounces", "adaptive_threshold",
-                "crop", "sampling_pattern", "light_tree", "environment_map")
+                "crop", "sampling_pattern", "light_tree", "environment_map", "environment_samples")
 
 
 def quality_levels(variant: str) -> dict:
@@ -121,7 +111,8 @@ def quality_levels(variant: str) -> dict:
     levels = {}
     for level in QUALITY:
         config = options.render_settings(variant, quality=level)
-        levels[f"quality {level}"] = dict(B, **{k: getattr(config, k) for k in QUALITY_KEYS}, peel_mode="portal")
+        levels[f"quality {level}"] = dict(B, **{k: getattr(config, k) for k in QUALITY_KEYS}, peel_mode="portal",
+                                          turn_scene=True)  # as generate renders it
     return levels
 
 
@@ -135,11 +126,11 @@ def render_reference(jobs, work: Path, samples: int) -> list[dict]:
     refs = []
     for job, meta, backgrounds in jobs:
         ref = json.loads(json.dumps(job))
-        ref["render"].update(samples=samples, denoise="none", adaptive_threshold=0.0, crop=True, crop_margin=2,
+        ref["render"].update(samples=samples, environment_samples=0, denoise="none", adaptive_threshold=0.0, crop=True, crop_margin=2,
                              peel=True, peel_mode="portal", seed=(job["render"]["seed"] + 1) % 2**32,
                              sampling_pattern="tabulated_sobol", light_tree=True, environment_map=512)
         # keys at the worker's default are left out: the reference does not change with the preset
-        for key in ("sampling_pattern", "light_tree", "environment_map"):
+        for key in ("sampling_pattern", "light_tree", "environment_map", "environment_samples"):
             if ref["render"].get(key) == common.WORKER_DEFAULTS[key]:
                 ref["render"].pop(key)
         folder = work / f"reference_{digest(ref)}"

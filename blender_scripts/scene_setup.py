@@ -13,7 +13,9 @@ import numpy as np
 from mathutils import Matrix
 
 MAX_TRANSPARENT_BOUNCES = 1024  # Blender's upper limit for transparent bounces
-TURN_SCENE_MAX_TRIANGLES = 250_000  # moving this many costs Cycles about a 1024-wide importance map's rebuild
+# a panorama-lit view without lights turns the scene for meshes up to this size (moving them costs
+# Cycles about 0.085 s per view, its BVH); a bigger one turns the world's look-up and takes all ``samples``
+TURN_SCENE_MAX_TRIANGLES = 250_000
 DENOISE_PASSES = {"albedo_normal": "RGB_ALBEDO_NORMAL", "albedo": "RGB_ALBEDO", "none": "RGB"}  # OIDN guides
 
 

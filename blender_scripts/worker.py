@@ -291,7 +291,8 @@ def run_job(job: dict) -> dict:
             # moving lights rebuild the BVH as a moved mesh does: then turning costs nothing more
             turned = bool(settings["turn_scene"]) and (small or bool(view["lights"]))
             lights = place_view(scene, cam, objects, lights, world, view, width, height, turned)
-            change(scene.cycles, "samples", samples[view.get("environment") is not None])
+            # the fewer samples hold the RGB's PSNR only with the turned scene's importance map
+            change(scene.cycles, "samples", samples[turned and view.get("environment") is not None])
             path = os.path.join(raw, raw_name(RAW_RGB, view["index"]))
             if crop:
                 box = object_box(vertices, view, width, height, margin)

@@ -130,21 +130,24 @@ def test_the_turned_scene_renders_the_turned_worlds_image(tmp_path):
 
 @pytest.mark.blender
 def test_environment_samples_render_the_panorama_lit_views(tmp_path):
-    """``render.environment_samples`` is the sample count of a view a panorama lights:
-    samples 1 with environment_samples 16 renders the same bytes as samples 16; the other
-    way round it differs."""
+    """``render.environment_samples`` is the sample count of a view a panorama lights, where
+    the scene turns: samples 1 with environment_samples 16 renders the same bytes as samples
+    16; the other way round it differs; with the world's look-up turned it is ignored (its
+    fewer samples hold the PSNR only with the turned scene's importance map)."""
     pixels = {}
-    for name, samples, environment in (("16", 16, 0), ("1 + 16", 1, 16), ("16 + 1", 16, 1)):
-        folder = tmp_path / name.replace(" + ", "_")
+    for name, samples, environment, turn in (("16", 16, 0, True), ("1 + 16", 1, 16, True), ("16 + 1", 16, 1, True),
+                                             ("16, world", 16, 0, False), ("16 + 1, world", 16, 1, False)):
+        folder = tmp_path / name.replace(" + ", "_").replace(", ", "_")
         folder.mkdir()
         job = sphere_job(folder, [rot_y(40.0)])
-        job["render"].update(samples=samples, environment_samples=environment)
+        job["render"].update(samples=samples, environment_samples=environment, turn_scene=turn)
         check_job(job)
         render_job(job, folder)
         rgb = composite.read_raw(folder / "raw" / raw_name(RAW_RGB, 0))
         pixels[name] = np.stack([rgb[c] for c in "RGBA"])
     assert np.array_equal(pixels["1 + 16"], pixels["16"])
     assert not np.array_equal(pixels["16 + 1"], pixels["16"])
+    assert np.array_equal(pixels["16 + 1, world"], pixels["16, world"])
 
 
 def test_environment_is_checked(tmp_path):

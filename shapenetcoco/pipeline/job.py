@@ -52,7 +52,7 @@ job with it before the worker reads it).
     ``environment_map`` (int, 16..8192, optional, default 512): width of the importance
     map of a panorama that lights the object (``views[].environment``).
     ``environment_samples`` (int, 0..65536, optional, default 0): Cycles samples of a
-    view a panorama lights (0: ``samples``).
+    view a panorama lights, where the scene turns (``turn_scene``; 0: ``samples``).
     ``turn_scene`` (bool, optional, default true): a view a panorama lights draws the
     mesh, camera and lights in the panorama's frame, so that the world and its importance
     map stay the same across the views sharing a panorama (a view without lights: meshes
