@@ -257,7 +257,6 @@ def run_job(job: dict) -> dict:
     scene = bpy.context.scene
     settings = job["render"]
     width, height = settings["width"], settings["height"]
-    full = (0, 0, width, height)
     crop = bool(settings["crop"])
     setup_render(scene, settings)
     device = setup_device(scene, settings["device"])
